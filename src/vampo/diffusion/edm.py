@@ -126,4 +126,3 @@ def denoising_loss(
     denoised = denoiser(x_noisy, sigma, cond)
     err = ((denoised.float() - x0.float()) ** 2).mean(dim=tuple(range(1, x0.ndim)))
     return (loss_weight(sigma, pre) * err).mean()
-

@@ -65,9 +65,7 @@ def euler_step(x: Tensor, denoised: Tensor, sigma: float | Tensor, sigma_next: f
     return x + (as_sigma(sigma_next, x) - as_sigma(sigma, x)) * to_d(x, sigma, denoised)
 
 
-def get_ancestral_step(
-    sigma_from: float | Tensor, sigma_to: float | Tensor, eta: float = 1.0
-) -> tuple[Tensor, Tensor]:
+def get_ancestral_step(sigma_from: float | Tensor, sigma_to: float | Tensor, eta: float = 1.0) -> tuple[Tensor, Tensor]:
     """(σ_down, σ_up): σ_up = min(σ', η·sqrt(σ'²(σ² − σ'²)/σ²)), σ_down = sqrt(σ'² − σ_up²)."""
     sigma_from = torch.as_tensor(sigma_from, dtype=torch.float32)
     sigma_to = torch.as_tensor(sigma_to, dtype=torch.float32, device=sigma_from.device)
@@ -234,7 +232,9 @@ def hybrid_sample(
             first_denoised = denoised
         if callback is not None:
             callback(StepInfo(i, x, s, s_next, denoised, stochastic=True))
-        eps = noise[i] if noise is not None else torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+        eps = (
+            noise[i] if noise is not None else torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+        )
         step = ancestral_step(x, denoised, s, s_next, eps, eta)
         xs.append(x)
         samples.append(step.sample)

@@ -27,7 +27,9 @@ def karras_sigmas(
     if not rho > 0:
         raise ValueError(f"rho must be positive, got {rho}")
     # float64 for the ramp so that float32 schedules are strictly decreasing even for long ones.
-    ramp = torch.linspace(0, 1, num_steps, dtype=torch.float64) if num_steps > 1 else torch.zeros(1, dtype=torch.float64)
+    ramp = (
+        torch.linspace(0, 1, num_steps, dtype=torch.float64) if num_steps > 1 else torch.zeros(1, dtype=torch.float64)
+    )
     min_inv_rho, max_inv_rho = sigma_min ** (1 / rho), sigma_max ** (1 / rho)
     sigmas = (max_inv_rho + ramp * (min_inv_rho - max_inv_rho)) ** rho
     sigmas = torch.cat([sigmas, sigmas.new_zeros(1)]).to(dtype)
