@@ -48,14 +48,13 @@ def _check_type(value: Any, tp: Any, key: str, source: str) -> Any:
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
-        errors = []
         for a in args:
             if a is type(None):
                 continue
             try:
                 return _check_type(value, a, key, source)
-            except ConfigError as e:
-                errors.append(str(e))
+            except ConfigError:
+                continue
         raise ConfigError(f"{source}: key {key!r}: {value!r} matches none of {tp}")
     if origin is typing.Literal:
         if value not in args:
@@ -78,6 +77,11 @@ def _check_type(value: Any, tp: Any, key: str, source: str) -> Any:
             raise ConfigError(f"{source}: key {key!r}: expected a mapping for {tp.__name__}, got {value!r}")
         return _from_dict(tp, value, source, prefix=f"{key}.")
     if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads "1e-6" (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                pass
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{source}: key {key!r}: expected a number, got {value!r}")
         return float(value)

@@ -67,8 +67,11 @@ def euler_step(x: Tensor, denoised: Tensor, sigma: float | Tensor, sigma_next: f
 
 def get_ancestral_step(sigma_from: float | Tensor, sigma_to: float | Tensor, eta: float = 1.0) -> tuple[Tensor, Tensor]:
     """(σ_down, σ_up): σ_up = min(σ', η·sqrt(σ'²(σ² − σ'²)/σ²)), σ_down = sqrt(σ'² − σ_up²)."""
-    sigma_from = torch.as_tensor(sigma_from, dtype=torch.float32)
-    sigma_to = torch.as_tensor(sigma_to, dtype=torch.float32, device=sigma_from.device)
+    # float32 unless given float64 tensors (the closed-form tests run the whole chain in float64).
+    sigma_from = torch.as_tensor(sigma_from)
+    sigma_to = torch.as_tensor(sigma_to, device=sigma_from.device)
+    dtype = torch.float64 if torch.float64 in (sigma_from.dtype, sigma_to.dtype) else torch.float32
+    sigma_from, sigma_to = sigma_from.to(dtype), sigma_to.to(dtype)
     if eta < 0:
         raise ValueError(f"eta must be >= 0, got {eta}")
     var_up = (sigma_to**2 * (sigma_from**2 - sigma_to**2) / sigma_from**2).clamp(min=0)
@@ -222,7 +225,7 @@ def hybrid_sample(
     k = stochastic_steps
     if noise is not None and noise.shape != (k, *x.shape):
         raise ValueError(f"noise must have shape {(k, *x.shape)} (k, B, ...), got {tuple(noise.shape)}")
-    sigmas = sigmas.to(device=x.device, dtype=torch.float32)
+    sigmas = sigmas.to(device=x.device, dtype=torch.float64 if x.dtype == torch.float64 else torch.float32)
     xs, samples, means, stds, log_probs = [], [], [], [], []
     first_denoised = None
     for i in range(k):
