@@ -1,0 +1,1 @@
+"""Evaluation: the CALVIN chain protocol, visual-dynamics metrics, vision–action coupling."""
