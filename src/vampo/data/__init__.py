@@ -1,0 +1,1 @@
+"""Datasets: the CALVIN layout (writer, reader, windows, check), generation, text embeddings, latent cache."""

@@ -1,0 +1,133 @@
+"""`check_split`: validate a CALVIN-layout split folder file by file; errors name the file and the problem."""
+
+from __future__ import annotations
+
+import zipfile
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vampo.data.calvin import EP_IDS, FRAME_SPEC, LANG_DIR, LANG_FILE, frame_path, load_annotations
+
+
+class DataCheckError(ValueError):
+    """The split is malformed; the message names the file and the problem."""
+
+
+def _frame(path: Path) -> dict[str, np.ndarray]:
+    if not path.is_file():
+        raise DataCheckError(f"{path}: missing frame file")
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
+        raise DataCheckError(f"{path}: unreadable or truncated npz ({type(e).__name__}: {e})") from e
+
+
+def _check_frame(path: Path, arrs: dict[str, np.ndarray], sizes: dict[str, tuple[int, ...]]) -> None:
+    for key, (kind, shape) in FRAME_SPEC.items():
+        if key not in arrs:
+            raise DataCheckError(f"{path}: missing key {key!r} (has {sorted(arrs)})")
+        a = arrs[key]
+        if kind == "u" and a.dtype != np.uint8:
+            raise DataCheckError(f"{path}: key {key!r} has dtype {a.dtype}, expected uint8")
+        if kind == "f" and a.dtype.kind != "f":
+            raise DataCheckError(f"{path}: key {key!r} has dtype {a.dtype}, expected a float dtype")
+        if shape is None:  # images: 3 channels for rgb, 2-D for depth, one size per split
+            want_ndim = 3 if key.startswith("rgb") else 2
+            if a.ndim != want_ndim or (want_ndim == 3 and a.shape[-1] != 3):
+                raise DataCheckError(
+                    f"{path}: key {key!r} has shape {a.shape}, expected {'(H, W, 3)' if want_ndim == 3 else '(H, W)'}"
+                )
+            cam = key.split("_")[1]
+            hw = tuple(a.shape[:2])
+            if cam in sizes and sizes[cam] != hw:
+                raise DataCheckError(
+                    f"{path}: key {key!r} has size {hw}, but the {cam} camera is {sizes[cam]} elsewhere in the split"
+                )
+            sizes.setdefault(cam, hw)
+        elif a.shape != shape:
+            raise DataCheckError(f"{path}: key {key!r} has shape {a.shape}, expected {shape}")
+        if kind == "f" and not np.isfinite(a).all():
+            raise DataCheckError(f"{path}: key {key!r} has non-finite values")
+    rel = arrs["rel_actions"]
+    if np.abs(rel).max() > 1.0 + 1e-6:
+        raise DataCheckError(f"{path}: rel_actions outside [-1, 1]: {rel.tolist()}")
+
+
+def check_split(path: str | Path, every: int = 1) -> dict[str, Any]:
+    """Validate a split folder (the one holding ep_start_end_ids.npy); return a summary dict.
+
+    Every frame file of every episode is opened (or every `every`-th one plus each episode's first and last).
+    Raises `DataCheckError` (a ValueError) or FileNotFoundError naming the file and the problem.
+    """
+    split = Path(path)
+    if not split.is_dir():
+        raise FileNotFoundError(f"{split}: not a folder")
+    ep_path = split / EP_IDS
+    if not ep_path.is_file():
+        raise FileNotFoundError(f"{ep_path}: missing (PATH must be a split folder holding {EP_IDS})")
+    try:
+        eps = np.load(ep_path)
+    except (ValueError, OSError, EOFError) as e:
+        raise DataCheckError(f"{ep_path}: unreadable ({e})") from e
+    if eps.ndim != 2 or eps.shape[1] != 2 or eps.dtype.kind not in "iu":
+        raise DataCheckError(f"{ep_path}: expected an integer array of shape (E, 2), got {eps.dtype} {eps.shape}")
+    if len(eps) == 0:
+        raise DataCheckError(f"{ep_path}: no episodes")
+    order = np.argsort(eps[:, 0])
+    for i in range(len(eps)):
+        a, b = eps[i]
+        if a > b:
+            raise DataCheckError(f"{ep_path}: episode {i} has start {a} > end {b}")
+    s = eps[order]
+    overlap = np.flatnonzero(s[1:, 0] <= s[:-1, 1])
+    if len(overlap):
+        j = overlap[0]
+        raise DataCheckError(f"{ep_path}: episodes {s[j].tolist()} and {s[j + 1].tolist()} overlap")
+    sizes: dict[str, tuple[int, ...]] = {}
+    frames = 0
+    for a, b in eps:
+        ids = range(int(a), int(b) + 1)
+        if every > 1:
+            ids = sorted(set(range(int(a), int(b) + 1, every)) | {int(a), int(b)})
+        for f in ids:
+            p = frame_path(split, f)
+            _check_frame(p, _frame(p), sizes)
+        frames += int(b - a + 1)
+    lang_path = split / LANG_DIR / LANG_FILE
+    if not lang_path.is_file():
+        raise FileNotFoundError(f"{lang_path}: missing language annotations")
+    lang = load_annotations(split)
+    n = len(lang["ann"])
+    if not (len(lang["task"]) == n == len(lang["emb"]) == len(lang["indx"])):
+        raise DataCheckError(
+            f"{lang_path}: language.ann ({n}), language.task ({len(lang['task'])}), language.emb "
+            f"({len(lang['emb'])}) and info.indx ({len(lang['indx'])}) differ in length"
+        )
+    raw = np.load(lang_path, allow_pickle=True).item()["language"]["emb"]
+    if np.asarray(raw).ndim not in (2, 3):
+        raise DataCheckError(f"{lang_path}: language.emb has shape {np.shape(raw)}, expected (N, 1, D) or (N, D)")
+    for i, (a, b) in enumerate(lang["indx"]):
+        inside = (s[:, 0] <= a) & (b <= s[:, 1]) & (a <= b)
+        if not inside.any():
+            raise DataCheckError(
+                f"{lang_path}: annotation {i} ({lang['task'][i]!r}) covers frames [{a}, {b}], outside every episode"
+            )
+        if not all(isinstance(t, str) for t in (lang["ann"][i], lang["task"][i])):
+            raise DataCheckError(f"{lang_path}: annotation {i} has a non-string ann or task")
+    counts = Counter(lang["task"])
+    return {
+        "path": str(split),
+        "episodes": int(len(eps)),
+        "frames": frames,
+        "annotations": n,
+        "tasks": len(counts),
+        "task_counts": dict(sorted(counts.items())),
+        "frame_ids": [int(s[0, 0]), int(s[-1, 1])],
+        "rgb_static": [*sizes.get("static", ()), 3],
+        "rgb_gripper": [*sizes.get("gripper", ()), 3],
+        "emb_dim": int(lang["emb"].shape[1]) if n else 0,
+    }

@@ -1,0 +1,54 @@
+"""`vampo data generate` and `vampo data check`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("data", help="generate or check datasets in the CALVIN layout")
+    dsub = p.add_subparsers(dest="data_command", metavar="SUBCOMMAND", required=True)
+
+    g = dsub.add_parser("generate", help="record expert demonstrations of tabletop task chains (CALVIN layout)")
+    g.add_argument("--out", required=True, help="dataset root; the split is written to OUT/SPLIT")
+    g.add_argument("--split", default="training", help="split folder name (default training)")
+    g.add_argument("--scenes", nargs="+", default=["A", "B", "C"], help="scene variants (default A B C)")
+    g.add_argument("--episodes", type=int, default=32, help="episodes (chains) to record (default 32)")
+    g.add_argument("--chain-len", type=int, default=5, help="subtasks per chain (default 5)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--image-size", type=int, default=64, help="static camera size (default 64; CALVIN 200)")
+    g.add_argument("--gripper-size", type=int, default=32, help="gripper camera size (default 32; CALVIN 84)")
+    g.add_argument("--max-steps", type=int, default=360, help="step budget per subtask (default 360)")
+    g.add_argument("--batch", type=int, default=16, help="chains executed together (default 16)")
+    g.add_argument("--noise", type=float, default=0.1, help="expert action noise (default 0.1)")
+    g.add_argument("--paraphrases", choices=("train", "eval"), default="train", help="instruction set (default train)")
+    g.add_argument("--overwrite", action="store_true", help="replace an existing split folder")
+    g.add_argument("--resume", action="store_true", help="continue an interrupted run with the same settings")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.set_defaults(handler=_generate)
+
+    c = dsub.add_parser("check", help="validate a split folder and print a JSON summary")
+    c.add_argument("path", help="split folder (the one holding ep_start_end_ids.npy)")
+    c.add_argument("--every", type=int, default=1, help="open every N-th frame only (default: all)")
+    c.set_defaults(handler=_check)
+
+
+def _generate(args: argparse.Namespace) -> int:
+    from vampo.data.generate import GenerateConfig, generate_split
+
+    cfg = GenerateConfig(
+        scenes=list(args.scenes), split=args.split, episodes=args.episodes, chain_len=args.chain_len, seed=args.seed,
+        image_size=args.image_size, gripper_size=args.gripper_size, max_steps=args.max_steps, batch=args.batch,
+        noise=args.noise, paraphrases=args.paraphrases,
+    )  # fmt: skip
+    summary = generate_split(args.out, cfg, progress=not args.no_progress, overwrite=args.overwrite, resume=args.resume)
+    print(json.dumps(summary))
+    return 0
+
+
+def _check(args: argparse.Namespace) -> int:
+    from vampo.data.check import check_split
+
+    print(json.dumps(check_split(args.path, every=args.every)))
+    return 0
