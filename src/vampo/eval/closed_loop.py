@@ -1,0 +1,201 @@
+"""Closed-loop evaluation by CALVIN's protocol (DESIGN.md §6), many chains at a time.
+
+M chains run in one vectorised env; at every control step the envs whose action queue is empty get a new
+chunk from ONE batched controller call (all K actions of a chunk are executed, as in VPP); after every env
+step the oracle judges the current subtask from the state at its start and now. A subtask that succeeds
+starts the next one (the controller is told, and re-plans at once); one that runs out of its step budget
+ends the chain. The controller is anything with `begin` and `act` (a learned policy, the scripted
+experts, random actions), so every baseline goes through the same loop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from vampo.eval.protocol import summarize_chains
+
+
+class Controller(Protocol):
+    """What the chain loop drives. `mask` marks the envs concerned; other rows are ignored."""
+
+    def begin(self, state: Mapping[str, np.ndarray], tasks: Sequence[str | None], mask: np.ndarray) -> None:
+        """A new subtask `tasks[i]` starts now for every env i in `mask`."""
+
+    def act(self, obs: Mapping[str, np.ndarray], state: Mapping[str, np.ndarray], mask: np.ndarray) -> np.ndarray:
+        """Action chunks (N, K, 7) for the envs in `mask` (rows outside it may be anything)."""
+
+
+@dataclass
+class ChainResult:
+    scene: str
+    chain: tuple[str, ...]
+    completed: int = 0
+    steps: list[int] = field(default_factory=list)  # env steps spent on each attempted subtask
+
+
+@dataclass
+class EvalResult:
+    chains: list[ChainResult]
+    summary: dict[str, Any]  # success_in_a_row, avg_len, avg_len_ci95, num_chains, chain_len
+    per_task: dict[str, dict[str, float]]  # task → attempts, successes, success_rate
+    videos: list[np.ndarray]  # (T, H, W, 3) uint8 static-camera frames of the first `record` chains
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            **self.summary,
+            "per_task": self.per_task,
+            "chains": [{"scene": c.scene, "chain": list(c.chain), "completed": c.completed} for c in self.chains],
+        }
+
+
+def run_chains(
+    controller: Controller,
+    sequences: Sequence[tuple[str, Mapping[str, np.ndarray], Sequence[str]]],
+    max_steps: int = 360,
+    image_size: int = 64,
+    gripper_size: int = 32,
+    record: int = 0,
+    progress: bool = True,
+) -> EvalResult:
+    """Run every (scene, start state, chain) with `controller`; returns chain results and the summary."""
+    from vampo.envs.tabletop.env import TabletopVecEnv
+
+    if not sequences:
+        raise ValueError("no evaluation sequences given")
+    n = len(sequences)
+    scenes = [s for s, _, _ in sequences]
+    chains = [tuple(c) for _, _, c in sequences]
+    lengths = np.array([len(c) for c in chains])
+    if (lengths == 0).any():
+        raise ValueError("every chain needs at least one subtask")
+    env = TabletopVecEnv(n, scenes, image_size, gripper_size)
+    states = {k: np.stack([np.asarray(st[k]) for _, st, _ in sequences]) for k in ("robot_obs", "scene_obs")}
+    obs = env.reset(states=states)
+    results = [ChainResult(scenes[i], chains[i]) for i in range(n)]
+    k = np.zeros(n, int)  # index of the current subtask
+    active = np.ones(n, bool)
+    sub_start = env.get_state()
+    sub_steps = np.zeros(n, int)
+    controller.begin(sub_start, [c[0] for c in chains], active.copy())
+    queue: np.ndarray | None = None  # (N, K, 7)
+    ptr = np.zeros(n, int)
+    frames: list[np.ndarray] = []
+    bar = tqdm(total=int(lengths.sum()), desc="subtasks", disable=not progress, leave=False)
+    while active.any():
+        need = active & (ptr >= (queue.shape[1] if queue is not None else 0))
+        if need.any():
+            chunk = np.asarray(controller.act(obs, env.get_state(), need), dtype=np.float32)
+            if chunk.ndim != 3 or chunk.shape[0] != n or chunk.shape[2] != 7:
+                raise ValueError(f"controller returned actions of shape {chunk.shape}, expected ({n}, K, 7)")
+            if queue is None or queue.shape[1] != chunk.shape[1]:
+                queue = np.zeros_like(chunk)
+            queue[need] = chunk[need]
+            ptr[need] = 0
+        a = queue[np.arange(n), np.minimum(ptr, queue.shape[1] - 1)]  # (N, 7)
+        ptr += 1
+        if record:
+            frames.append(obs["rgb_static"][:record].copy())
+        obs = env.step(a)
+        sub_steps += active
+        cur = [chains[i][min(k[i], lengths[i] - 1)] for i in range(n)]
+        now = env.get_state()
+        ok = env.oracle.success(sub_start, now, cur) & active
+        timeout = active & ~ok & (sub_steps >= max_steps)
+        for i in np.flatnonzero(ok | timeout):
+            results[i].steps.append(int(sub_steps[i]))
+        for i in np.flatnonzero(ok):
+            results[i].completed += 1
+        k += ok
+        bar.update(int(ok.sum()) + int(sum(lengths[i] - k[i] for i in np.flatnonzero(timeout))))
+        finished = ok & (k >= lengths)
+        active &= ~finished & ~timeout
+        nxt = ok & active
+        if nxt.any():
+            for key in ("robot_obs", "scene_obs"):
+                sub_start[key][nxt] = now[key][nxt]
+            sub_steps[nxt] = 0
+            ptr[nxt] = queue.shape[1]  # drop the rest of the old chunk: re-plan for the new instruction
+            controller.begin(now, [chains[i][k[i]] if nxt[i] else None for i in range(n)], nxt)
+    bar.close()
+    if record:
+        frames.append(obs["rgb_static"][:record].copy())
+    chain_len = int(lengths.max())
+    summary = summarize_chains([r.completed for r in results], chain_len)
+    per_task: dict[str, dict[str, float]] = {}
+    for r in results:
+        for j in range(min(r.completed + 1, len(r.chain))):
+            t = per_task.setdefault(r.chain[j], {"attempts": 0, "successes": 0})
+            t["attempts"] += 1
+            t["successes"] += int(j < r.completed)
+    for t in per_task.values():
+        t["success_rate"] = t["successes"] / t["attempts"]
+    videos = [np.stack([f[i] for f in frames]) for i in range(min(record, n))] if record else []
+    return EvalResult(results, summary, dict(sorted(per_task.items())), videos)
+
+
+class ExpertController:
+    """The scripted experts as a controller (K = 1): the benchmark's upper reference."""
+
+    def __init__(self, scenes: Sequence[str], noise: float = 0.0, seed: int = 0):
+        from vampo.envs.tabletop.experts import TabletopExpert
+
+        self.expert = TabletopExpert(list(scenes), noise=noise, rng=np.random.default_rng(seed))
+
+    def begin(self, state, tasks, mask):
+        self.expert.begin(state, tasks, mask)
+
+    def act(self, obs, state, mask):
+        return self.expert.act(state)[:, None, :]  # (N, 1, 7)
+
+
+class RandomController:
+    """Uniform random relative actions (K = 1): the benchmark's lower reference."""
+
+    def __init__(self, n: int, seed: int = 0):
+        self.n = n
+        self.rng = np.random.default_rng(seed)
+
+    def begin(self, state, tasks, mask):
+        pass
+
+    def act(self, obs, state, mask):
+        return self.rng.uniform(-1, 1, size=(self.n, 1, 7)).astype(np.float32)
+
+
+class PolicyController:
+    """A learned policy with `predict_actions(obs_batch, lang_emb_batch, generator) -> (B, K, 7)`.
+
+    Instructions are the evaluation paraphrases (kept apart from training ones), embedded once each.
+    Only the envs that need a new chunk are passed to the policy, in one batched call.
+    """
+
+    def __init__(self, policy: Any, n: int, encoder: Any, cameras: Sequence[str], seed: int = 0,
+                 instruction_split: str = "eval"):  # fmt: skip
+        from vampo.envs.tabletop.instructions import instructions
+
+        self.policy = policy
+        self.encoder = encoder
+        self.cameras = tuple(cameras)
+        self.lang = np.zeros((n, encoder.dim), np.float32)
+        self.generator = torch.Generator().manual_seed(seed)
+        self._instruction = lambda task: instructions(task, instruction_split)[0]
+
+    def begin(self, state, tasks, mask):
+        idx = np.flatnonzero(mask)
+        if idx.size:
+            self.lang[idx] = self.encoder.encode([self._instruction(tasks[i]) for i in idx])
+
+    def act(self, obs, state, mask):
+        idx = np.flatnonzero(mask)
+        batch = {cam: obs[cam][idx] for cam in self.cameras}
+        chunk = self.policy.predict_actions(batch, self.lang[idx], self.generator)  # (b, K, 7)
+        chunk = chunk.detach().cpu().numpy() if isinstance(chunk, torch.Tensor) else np.asarray(chunk)
+        out = np.zeros((mask.shape[0], chunk.shape[1], 7), np.float32)
+        out[idx] = chunk
+        return out
