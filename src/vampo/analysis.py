@@ -68,19 +68,22 @@ def action_feature_jacobian(
     def f_flat(u: Tensor) -> Tensor:
         return fn(u.reshape(shape)).reshape(-1)  # (d_a,)
 
+    # torch.autograd.functional.jacobian (one backward per output) works for any differentiable fn,
+    # including attention kernels without forward-mode support.
     if projection_dim is None:
-        return torch.func.jacrev(f_flat)(flat)  # (d_a, d_v)
+        return torch.autograd.functional.jacobian(f_flat, flat)  # (d_a, d_v)
     d_v = flat.numel()
     if not 0 < projection_dim <= d_v:
         raise ValueError(f"projection_dim must be in [1, {d_v}], got {projection_dim}")
     gauss = torch.randn(d_v, projection_dim, generator=generator, dtype=torch.float64).to(flat.dtype)
     P, _ = torch.linalg.qr(gauss)  # (d_v, p), orthonormal columns: singular values of J·P ≤ those of J
+    P = P.to(flat.device)
 
     def f_proj(z: Tensor) -> Tensor:
         return f_flat(flat + P @ z)
 
     z0 = torch.zeros(projection_dim, dtype=flat.dtype, device=flat.device)
-    return torch.func.jacfwd(f_proj)(z0)  # (d_a, p)
+    return torch.autograd.functional.jacobian(f_proj, z0)  # (d_a, p)
 
 
 def er_summary(jacobians: list[Tensor]) -> dict[str, float]:

@@ -12,11 +12,19 @@ import sys
 from collections.abc import Sequence
 
 from vampo import __version__
+from vampo.data import cli as data_cli
 from vampo.diffusion import cli as diffusion_cli
+from vampo.eval import cli as eval_cli
+from vampo.models import cli as models_cli
+from vampo.rl import cli as rl_cli
 
 # Each entry adds its subcommands to the parser; order is the order of `vampo --help`.
 REGISTRARS = [
     diffusion_cli.register,
+    data_cli.register,
+    models_cli.register,
+    rl_cli.register,
+    eval_cli.register,
 ]
 
 

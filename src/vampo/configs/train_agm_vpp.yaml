@@ -1,0 +1,15 @@
+# vampo train-agm --preset vpp vpm=VPP_DIR latents=CACHE: VPP-scale Video Former + AGM (GPUs; paper: ~10 epochs).
+policy: vpp
+clip_path: clip-vit-base-patch32  # local CLIP text model folder (override with clip_path=DIR)
+heldout: 256
+save_vpm: false
+loop:
+  steps: 40000
+  batch_size: 64
+  lr: 1.0e-4
+  weight_decay: 0.05
+  warmup_steps: 1000
+  log_every: 50
+  checkpoint_every: 2000
+  device: cuda
+  mixed_precision: bf16

@@ -1,0 +1,28 @@
+"""`vampo evaluate` (closed-loop chains) and `vampo analyze er` (vision–action coupling)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="closed-loop evaluation by CALVIN's chain protocol on the built-in benchmark",
+        description="Presets: vampo/configs/evaluate_*.yaml. policy=shipped|expert|random|PATH, vpm=PATH.",
+    )
+    p.add_argument("--preset", default="smoke", help="smoke | full, or a YAML file (default smoke)")
+    p.add_argument("--out", required=True, help="run folder (results.json, metrics.jsonl, config.yaml, videos/)")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="e.g. policy=expert num_chains=200")
+    p.set_defaults(handler=_evaluate)
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from vampo.config import load_config
+    from vampo.pipeline.evaluate import STAGE, EvaluateConfig, evaluate
+
+    cfg = load_config(EvaluateConfig, args.preset, list(args.overrides), stage=STAGE)
+    res = evaluate(cfg, args.out)
+    print(json.dumps({k: res[k] for k in ("policy", "success_in_a_row", "avg_len", "avg_len_ci95", "num_chains")}))
+    return 0

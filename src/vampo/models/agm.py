@@ -1,0 +1,97 @@
+"""The action generation model: an MDT-style diffusion transformer over action chunks, EDM σ_data = 0.5.
+
+    encoder: [goal ‖ Video Former tokens] (B, 1 + F·L, D) → context          (vpp: 225 × 384, 4 layers)
+    decoder: [σ token ‖ c_in·a_σ tokens] (B, 1 + K, D), self-attn + cross-attn to context → F_θ (B, K, 7)
+    D_θ(a; σ) = c_skip·a + c_out·F_θ   (EDM Table 1, σ_data 0.5)
+
+Sampling: the probability-flow ODE with Euler steps on a Karras schedule (DDIM ≡ Euler in EDM form),
+10 deterministic steps from a_T = σ_max·ε; the final step lands on D(·; σ_min), clipped to [−1, 1].
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from vampo.diffusion import EDMDenoiser, Preconditioning, denoising_loss, euler_sample, karras_sigmas
+from vampo.models.layers import Block, fourier_embedding
+from vampo.models.presets import AGMConfig, init_weights
+
+AGM_COND_KEYS = ("tokens", "goal")
+
+
+class ActionTransformer(nn.Module):
+    """F_θ(c_in·a, c_noise, cond) with cond = {"tokens": (B, N, D), "goal": (B, D_goal)} → (B, K, action_dim)."""
+
+    def __init__(self, cfg: AGMConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.dim
+        self.goal_proj = nn.Linear(cfg.goal_dim, d)
+        self.obs_pos_emb = nn.Parameter(torch.zeros(1, 1 + cfg.num_obs_tokens, d))  # (1, 1 + N, D)
+        self.encoder = nn.ModuleList(
+            Block(d, cfg.heads, ff_mult=cfg.ff_mult, dropout=cfg.dropout) for _ in range(cfg.encoder_layers)
+        )
+        self.enc_norm = nn.LayerNorm(d)
+        self.sigma_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+        self.action_in = nn.Linear(cfg.action_dim, d)
+        self.action_pos_emb = nn.Parameter(torch.zeros(1, 1 + cfg.chunk, d))  # (1, 1 + K, D)
+        self.decoder = nn.ModuleList(
+            Block(d, cfg.heads, cross=True, ff_mult=cfg.ff_mult, dropout=cfg.dropout) for _ in range(cfg.decoder_layers)
+        )
+        self.dec_norm = nn.LayerNorm(d)
+        self.action_out = nn.Linear(d, cfg.action_dim)
+        self.action_out.zero_init = True  # F_θ = 0 at init: D starts as c_skip·a, a stable EDM start
+        init_weights(self)
+
+    def encode(self, cond: dict[str, Tensor]) -> Tensor:
+        """Context (B, 1 + N, D) from the goal and the observation tokens (independent of σ; reusable)."""
+        for k in AGM_COND_KEYS:
+            if k not in cond:
+                raise ValueError(f"AGM cond is missing key {k!r} (has {sorted(cond)})")
+        tokens, goal = cond["tokens"], cond["goal"]
+        n, d = self.cfg.num_obs_tokens, self.cfg.dim
+        if tokens.ndim != 3 or tokens.shape[1:] != (n, d):
+            raise ValueError(f"AGM cond['tokens'] must be (B, {n}, {d}), got {tuple(tokens.shape)}")
+        if goal.shape != (tokens.shape[0], self.cfg.goal_dim):
+            raise ValueError(f"AGM cond['goal'] must be (B, {self.cfg.goal_dim}), got {tuple(goal.shape)}")
+        h = torch.cat([self.goal_proj(goal)[:, None], tokens], dim=1) + self.obs_pos_emb  # (B, 1 + N, D)
+        for blk in self.encoder:
+            h = blk(h)
+        return self.enc_norm(h)
+
+    def forward(self, x_in: Tensor, c_noise: Tensor, cond: dict[str, Tensor]) -> Tensor:
+        context = cond["context"] if "context" in cond else self.encode(cond)
+        s = self.sigma_mlp(fourier_embedding(c_noise, self.cfg.dim))[:, None]  # (B, 1, D)
+        h = torch.cat([s, self.action_in(x_in)], dim=1) + self.action_pos_emb  # (B, 1 + K, D)
+        for blk in self.decoder:
+            h = blk(h, context)
+        return self.action_out(self.dec_norm(h[:, 1:]))  # (B, K, action_dim)
+
+
+class ActionGenerationModel(EDMDenoiser):
+    """`agm(a, sigma, cond) -> denoised` actions (B, K, action_dim), an EDM denoiser with σ_data 0.5."""
+
+    def __init__(self, cfg: AGMConfig):
+        super().__init__(
+            ActionTransformer(cfg), Preconditioning("edm", sigma_data=cfg.sigma_data, p_mean=-1.2, p_std=1.2)
+        )
+        self.cfg = cfg
+
+    def sigmas(self, device: torch.device | str | None = None) -> Tensor:
+        """Karras schedule of `num_steps` σ in [σ_min, σ_max] then 0 (11 entries for the paper's 10 steps)."""
+        return karras_sigmas(self.cfg.num_steps, self.cfg.sigma_min, self.cfg.sigma_max, device=device)
+
+    def loss(self, actions: Tensor, cond: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
+        """L_action = E λ(σ)·||D(a + σε, σ, c) − a||², ln σ ~ N(−1.2, 1.2²) (EDM)."""
+        return denoising_loss(self, actions, cond, self.pre, generator)
+
+    @torch.no_grad()
+    def sample(self, cond: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
+        """(B, K, action_dim) actions in [−1, 1] by `num_steps` deterministic Euler (DDIM) steps."""
+        b = cond["tokens"].shape[0]
+        device = cond["tokens"].device
+        sigmas = self.sigmas(device)
+        a = sigmas[0] * torch.randn((b, self.cfg.chunk, self.cfg.action_dim), generator=generator, device=device)
+        ctx = {"context": self.net.encode(cond)}  # the encoder runs once, not once per step
+        return euler_sample(self, a, sigmas, ctx).clamp(-1, 1)

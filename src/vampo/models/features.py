@@ -1,0 +1,145 @@
+"""First-step VPM features via forward hooks on the UNet's up-blocks (VPP's "predictive visual representation").
+
+`capture_features(vpm)` is a context manager: during ANY denoiser call inside it (a bare `vpm(x, σ, cond)`,
+or the first step of `hybrid_sample` in a GRPO rollout) the outputs of the chosen up-blocks are recorded —
+the UNet's own forward runs unchanged. The feature of one call is
+
+    up_blocks[i] outputs, resized to the largest of them and concatenated over channels → (B, F, C_feat, h_f, w_f)
+
+VPP (svd preset, 256² frames, 32² latents): up_blocks[0] 1280 × 8² (upsampled ×2) ‖ up_blocks[1] 1280 × 16²
+→ (B, 16, 2560, 16, 16). Tiny preset (64² frames, 16² latents): 64 × 8² ↑ ‖ 32 × 16² → (B, 8, 96, 16, 16).
+For the Video Former the maps become tokens (B, F, h_f·w_f, C_feat); two cameras go through the VPM as one
+batch and are concatenated along tokens → (B, F, 2·h_f·w_f, C_feat) (VPP's `extract_predictive_feature`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from vampo.models.vpm import VideoPredictionModel
+
+
+class capture_features:  # noqa: N801 — used as a context manager, like torch.no_grad
+    """Record the chosen up-block outputs of the UNet calls made inside the `with` block.
+
+    `features` is the feature of the first call (B, F, C_feat, h, w); `all_features` lists every call's
+    when `first_only=False`. Captured tensors are detached unless `detach=False`.
+    """
+
+    def __init__(self, vpm: VideoPredictionModel, first_only: bool = True, detach: bool = True):
+        self.vpm = vpm
+        self.blocks = tuple(vpm.cfg.cond.feature_blocks)
+        self.mode = vpm.cfg.cond.feature_resize
+        self.first_only = first_only
+        self.detach = detach
+        self.all_features: list[Tensor] = []
+        self._handles: list = []
+        self._current: dict[int, Tensor] | None = None
+        self._bf: tuple[int, int] | None = None
+        n = len(vpm.unet.up_blocks)
+        bad = [i for i in self.blocks if not 0 <= i < n]
+        if bad or not self.blocks:
+            raise ValueError(f"feature_blocks {self.blocks} must be indices into the UNet's {n} up_blocks")
+
+    @property
+    def features(self) -> Tensor:
+        if not self.all_features:
+            raise RuntimeError("no UNet call was made inside capture_features(); nothing was captured")
+        return self.all_features[0]
+
+    def _active(self) -> bool:
+        return not (self.first_only and self.all_features)
+
+    def _pre(self, module, args, kwargs) -> None:
+        sample = args[0] if args else kwargs["sample"]
+        self._bf = (sample.shape[0], sample.shape[1])  # (B, F) of the (B, F, 2C, h, w) UNet input
+        self._current = {} if self._active() else None
+
+    def _block_hook(self, i: int):
+        def hook(module, args, output) -> None:
+            if self._current is not None:
+                self._current[i] = output.detach() if self.detach else output  # (B·F, C_i, h_i, w_i)
+
+        return hook
+
+    def _post(self, module, args, kwargs, output) -> None:
+        if self._current is None:
+            return
+        maps = [self._current[i] for i in self.blocks]
+        size = max((m.shape[-2:] for m in maps), key=lambda s: s[0] * s[1])
+        maps = [
+            m if m.shape[-2:] == size else F.interpolate(m, size=tuple(size), mode=self.mode) for m in maps
+        ]  # each (B·F, C_i, h, w)
+        feat = torch.cat(maps, dim=1)  # (B·F, C_feat, h, w)
+        b, f = self._bf
+        self.all_features.append(feat.reshape(b, f, *feat.shape[1:]))  # (B, F, C_feat, h, w)
+        self._current = None
+
+    def __enter__(self) -> capture_features:
+        unet = self.vpm.unet
+        self._handles.append(unet.register_forward_pre_hook(self._pre, with_kwargs=True))
+        self._handles.append(unet.register_forward_hook(self._post, with_kwargs=True))
+        for i in self.blocks:
+            self._handles.append(unet.up_blocks[i].register_forward_hook(self._block_hook(i)))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for h in self._handles:
+            h.remove()
+        self._handles.clear()
+
+
+def feature_tokens(features: Tensor) -> Tensor:
+    """(B, F, C, h, w) feature maps → (B, F, h·w, C) tokens (row-major over h, w)."""
+    b, f, c, h, w = features.shape
+    return features.reshape(b, f, c, h * w).transpose(2, 3)  # (B, F, h·w, C)
+
+
+@dataclass
+class FirstStep:
+    """Result of one first-step VPM call."""
+
+    features: Tensor  # (B, F, C_feat, h_f, w_f) up-block features
+    denoised: Tensor  # (B, F, C, h, w) D(x_T; σ_0, c) — the one-step prediction
+    x: Tensor  # (B, F, C, h, w) the x_T it was computed from
+
+
+def first_step(
+    vpm: VideoPredictionModel,
+    cond: dict[str, Tensor],
+    generator: torch.Generator | None = None,
+    x: Tensor | None = None,
+    num_frames: int | None = None,
+) -> FirstStep:
+    """ONE UNet forward at the first σ of the sampling schedule from x_T = σ_0·ε (no CFG): VPP's features."""
+    b = cond["first_latent"].shape[0]
+    if x is None:
+        x = vpm.initial_noise(b, generator, num_frames)
+    sigma0 = vpm.sigmas(x.device)[0]
+    with capture_features(vpm) as cap:
+        denoised = vpm(x, sigma0, cond)
+    return FirstStep(features=cap.features, denoised=denoised, x=x)
+
+
+def camera_tokens(
+    vpm: VideoPredictionModel,
+    first_latents: list[Tensor],
+    text: Tensor,
+    generator: torch.Generator | None = None,
+    num_frames: int | None = None,
+) -> Tensor:
+    """First-step tokens of several cameras, batched through the VPM and concatenated along tokens.
+
+    first_latents: one (B, C, h, w) scaled latent per camera (static first); text (B, L, D_text).
+    Returns (B, F, n_cams·h_f·w_f, C_feat). Each camera gets its own x_T draw.
+    """
+    n = len(first_latents)
+    b = first_latents[0].shape[0]
+    cond = vpm.make_cond(torch.cat(first_latents, dim=0), text.repeat(n, 1, 1))  # camera-major (n·B, …)
+    out = first_step(vpm, cond, generator, num_frames=num_frames)
+    tokens = feature_tokens(out.features)  # (n·B, F, h·w, C)
+    return torch.cat(tokens.split(b, dim=0), dim=2)  # (B, F, n·h·w, C)

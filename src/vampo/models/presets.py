@@ -1,0 +1,402 @@
+"""Named size presets of every model (tiny for 2 CPU cores; svd / vpp for GPUs) and all weight init.
+
+The dataclasses here are the single source of truth for architecture hyper-parameters; checkpoints store
+them (diffusers `config.json` for the UNet and VAE, `vampo_*.json` for the rest) and loaders compare them.
+Shapes are those of DESIGN.md §3–§4 for the `svd`/`vpp` presets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import torch
+from torch import nn
+
+# ----------------------------------------------------------------------------------------------- VAE
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    """A diffusers VAE: SVD's `AutoencoderKLTemporalDecoder` ("temporal") or a plain `AutoencoderKL` ("kl")."""
+
+    # "temporal" is SVD's (3-D conv decoder, decodes a clip); "kl" is cheaper and what the tiny preset trains.
+    kind: Literal["temporal", "kl"] = "kl"
+    # Channel width per resolution level; len − 1 downsamplings (3 levels: 64 px → 16 latent px).
+    block_out_channels: tuple[int, ...] = (32, 64, 64)
+    # ResNet layers per level; SVD uses 2.
+    layers_per_block: int = 1
+    # Latent channels C of (F, C, h, w); 4 in SVD.
+    latent_channels: int = 4
+    # GroupNorm groups ("kl" only; the temporal decoder fixes 32); must divide every block width.
+    norm_num_groups: int = 16
+    # Frame side in pixels the VAE is used at (frames are resized to it before encoding).
+    sample_size: int = 64
+    # Latents are stored × this (SD/SVD 0.18215); the tiny VAE sets it to 1/std of its latents after training.
+    scaling_factor: float = 1.0
+
+    @property
+    def downsample(self) -> int:
+        """Pixel → latent side ratio."""
+        return 2 ** (len(self.block_out_channels) - 1)
+
+    @property
+    def latent_size(self) -> int:
+        return self.sample_size // self.downsample
+
+
+# ---------------------------------------------------------------------------------------------- UNet
+
+
+@dataclass(frozen=True)
+class UNetConfig:
+    """Arguments of diffusers `UNetSpatioTemporalConditionModel` (field names are diffusers' own)."""
+
+    # Latent side h = w the UNet is used at (32 for VPP's 256² frames).
+    sample_size: int = 16
+    # Noisy latent ‖ first-frame latent (SVD image-to-video conditioning) = 2 × latent channels.
+    in_channels: int = 8
+    # The v-prediction has the latent's channels.
+    out_channels: int = 4
+    # Down path; the last level has no attention (SVD: 3 cross-attention levels + 1 plain).
+    down_block_types: tuple[str, ...] = (
+        "CrossAttnDownBlockSpatioTemporal",
+        "CrossAttnDownBlockSpatioTemporal",
+        "DownBlockSpatioTemporal",
+    )
+    # Up path mirrors it; up_blocks[0] (plain) and up_blocks[1] are where VPP's features come from.
+    up_block_types: tuple[str, ...] = (
+        "UpBlockSpatioTemporal",
+        "CrossAttnUpBlockSpatioTemporal",
+        "CrossAttnUpBlockSpatioTemporal",
+    )
+    # Widths per level (multiples of 32: the spatio-temporal blocks use 32 GroupNorm groups).
+    block_out_channels: tuple[int, ...] = (32, 32, 64)
+    # Sinusoidal width of each of the 3 added time ids (fps, motion bucket, noise augmentation).
+    addition_time_embed_dim: int = 32
+    # = 3 × addition_time_embed_dim (the three ids are embedded and concatenated).
+    projection_class_embeddings_input_dim: int = 96
+    # ResNets per level (up blocks get one more).
+    layers_per_block: int = 1
+    # Key/value width of text cross-attention = text token width × text_repeat.
+    cross_attention_dim: int = 384
+    # Transformer blocks per attention level.
+    transformer_layers_per_block: int = 1
+    # Heads per level (head width = channels / heads).
+    num_attention_heads: tuple[int, ...] = (1, 1, 2)
+    # Default clip length; the forward pass reads F from the input, so this only documents the training length.
+    num_frames: int = 8
+
+    def diffusers_kwargs(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+# ------------------------------------------------------------------------------------ VPM conditioning
+
+
+@dataclass(frozen=True)
+class ConditioningConfig:
+    """How the VPM is conditioned and sampled: ONE setting shared by SFT, GRPO rollout and feature extraction."""
+
+    # "minilm": the dataset's 384-d sentence embedding `lang_emb`; "clip": a CLIP text model from a local path.
+    text_encoder: Literal["minilm", "clip"] = "minilm"
+    # Width of one text token as the encoder returns it (MiniLM 384, CLIP ViT-B/32 512).
+    text_dim: int = 384
+    # Text tokens per prompt (MiniLM: 1 sentence token; CLIP: VPP's 20-token max length).
+    text_tokens: int = 1
+    # Tokens are concatenated this many times along width before cross-attention (VPP: CLIP 512 → 1024).
+    text_repeat: int = 1
+    # SVD micro-conditioning ids, fixed (the reference code used different values in SFT/rollout/features).
+    # fps_id is the value fed as the first id: SVD's pipeline feeds fps − 1, i.e. 6 for 7 fps clips.
+    fps_id: int = 6
+    motion_bucket_id: int = 127
+    noise_aug_strength: float = 0.02
+    # The conditioning frame enters the UNet unscaled (SVD's pipeline uses the VAE mode without the scaling
+    # factor); the latent cache stores scaled latents, so the UNet input is first_latent × this (= 1/s).
+    first_latent_scale: float = 1.0
+    # Sampling / feature-extraction schedule (DESIGN.md §4): Karras, 20 steps, σ ∈ [0.002, 700].
+    num_steps: int = 20
+    sigma_min: float = 0.002
+    sigma_max: float = 700.0
+    # Up-blocks whose outputs form the first-step feature (VPP: 0 and 1), resized to the largest and concatenated.
+    feature_blocks: tuple[int, ...] = (0, 1)
+    # Interpolation used to bring up_blocks[0]'s map to the feature resolution (VPP: ×2 upsampling).
+    feature_resize: Literal["bilinear", "nearest"] = "bilinear"
+
+
+@dataclass(frozen=True)
+class VPMConfig:
+    """The video prediction model: SVD UNet + VAE + conditioning."""
+
+    unet: UNetConfig = field(default_factory=UNetConfig)
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    cond: ConditioningConfig = field(default_factory=ConditioningConfig)
+
+    @property
+    def feature_dim(self) -> int:
+        """Channels of the first-step feature: sum of the chosen up-blocks' output widths."""
+        rev = tuple(reversed(self.unet.block_out_channels))
+        return sum(rev[i] for i in self.cond.feature_blocks)
+
+    @property
+    def feature_size(self) -> int:
+        """Side of the feature map: the resolution of the deepest-numbered chosen up-block's output."""
+        levels = len(self.unet.block_out_channels)
+        i = max(self.cond.feature_blocks)
+        # up_blocks[i] ends with an upsampler unless it is the last block.
+        down = 2 ** (levels - 1 - i - (1 if i < levels - 1 else 0))
+        return self.unet.sample_size // down
+
+
+# -------------------------------------------------------------------------------------- Video Former
+
+
+@dataclass(frozen=True)
+class VideoFormerConfig:
+    """Perceiver resampler with temporal attention: (B, F, N, C_in) features → (B, F·L, D) tokens."""
+
+    # Channels of a feature token (VPP's code: 2560 = two up-blocks; the paper's table lists 1280).
+    input_dim: int = 96
+    # Hidden width of the input MLP (VPP: 2560 → 768 → 384).
+    mlp_hidden_dim: int = 128
+    # Token width D (paper: 384).
+    dim: int = 64
+    # Learned latents per frame L (paper: 14).
+    num_latents: int = 4
+    # Frames F the time embedding covers (paper: 16).
+    num_frames: int = 8
+    # Attention heads (paper: 8).
+    heads: int = 4
+    # Inner attention width = heads × head width (paper's "latent dim" 512 = 8 × 64).
+    latent_dim: int = 64
+    # Layers of (perceiver cross-attention, temporal self-attention, FFN) (paper: 6).
+    depth: int = 2
+    # FFN expansion.
+    ff_mult: int = 4
+
+
+# ------------------------------------------------------------------------------------------------ AGM
+
+
+@dataclass(frozen=True)
+class AGMConfig:
+    """MDT-style diffusion-transformer action head with EDM preconditioning (σ_data 0.5)."""
+
+    # Width of every token (paper: 384).
+    dim: int = 64
+    # Attention heads (paper: 8).
+    heads: int = 4
+    # Encoder layers over [goal ‖ Video Former tokens] (paper: 4).
+    encoder_layers: int = 2
+    # Decoder layers over the noisy action chunk with cross-attention (paper: 4).
+    decoder_layers: int = 2
+    # Condition tokens from the Video Former (F·L); the goal token makes the paper's 225 = 224 + 1.
+    num_obs_tokens: int = 32
+    # Width of the goal (instruction) vector (MiniLM 384; CLIP projection 512).
+    goal_dim: int = 384
+    # Action chunk K × action_dim (paper: 10 × 7).
+    chunk: int = 10
+    action_dim: int = 7
+    # FFN expansion.
+    ff_mult: int = 4
+    # Deterministic sampling steps (paper: 10) over a Karras schedule σ ∈ [σ_min, σ_max] (VPP: 0.001, 80).
+    num_steps: int = 10
+    sigma_min: float = 0.001
+    sigma_max: float = 80.0
+    # EDM data std of the actions (in [-1, 1]).
+    sigma_data: float = 0.5
+    # Dropout inside attention/FFN.
+    dropout: float = 0.0
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Video Former + AGM on top of a VPM's first-step features (both cameras)."""
+
+    video_former: VideoFormerConfig = field(default_factory=VideoFormerConfig)
+    agm: AGMConfig = field(default_factory=AGMConfig)
+    # Camera views passed through the VPM (batched) and concatenated along tokens (VPP: static + gripper).
+    cameras: tuple[str, ...] = ("rgb_static", "rgb_gripper")
+    # Gripper action dimension is snapped to ±1 when executing (CALVIN's binary gripper).
+    binarize_gripper: bool = True
+
+
+# --------------------------------------------------------------------------------------------- presets
+
+TINY_VPM = VPMConfig()
+
+SVD_VPM = VPMConfig(
+    unet=UNetConfig(
+        sample_size=32,
+        in_channels=8,
+        out_channels=4,
+        down_block_types=(
+            "CrossAttnDownBlockSpatioTemporal",
+            "CrossAttnDownBlockSpatioTemporal",
+            "CrossAttnDownBlockSpatioTemporal",
+            "DownBlockSpatioTemporal",
+        ),
+        up_block_types=(
+            "UpBlockSpatioTemporal",
+            "CrossAttnUpBlockSpatioTemporal",
+            "CrossAttnUpBlockSpatioTemporal",
+            "CrossAttnUpBlockSpatioTemporal",
+        ),
+        block_out_channels=(320, 640, 1280, 1280),
+        addition_time_embed_dim=256,
+        projection_class_embeddings_input_dim=768,
+        layers_per_block=2,
+        cross_attention_dim=1024,
+        transformer_layers_per_block=1,
+        num_attention_heads=(5, 10, 20, 20),
+        num_frames=16,
+    ),
+    vae=VAEConfig(
+        kind="temporal",
+        block_out_channels=(128, 256, 512, 512),
+        layers_per_block=2,
+        latent_channels=4,
+        norm_num_groups=32,
+        sample_size=256,
+        scaling_factor=0.18215,
+    ),
+    cond=ConditioningConfig(
+        text_encoder="clip",
+        text_dim=512,
+        text_tokens=20,
+        text_repeat=2,
+        first_latent_scale=1 / 0.18215,
+    ),
+)
+
+TINY_POLICY = PolicyConfig(
+    video_former=VideoFormerConfig(input_dim=TINY_VPM.feature_dim, num_frames=TINY_VPM.unet.num_frames),
+    agm=AGMConfig(num_obs_tokens=TINY_VPM.unet.num_frames * VideoFormerConfig().num_latents),
+)
+
+VPP_POLICY = PolicyConfig(
+    video_former=VideoFormerConfig(
+        input_dim=SVD_VPM.feature_dim,  # 2560 (VPP's code); set 1280 for a single up-block as the paper lists
+        mlp_hidden_dim=768,
+        dim=384,
+        num_latents=14,
+        num_frames=16,
+        heads=8,
+        latent_dim=512,
+        depth=6,
+    ),
+    agm=AGMConfig(
+        dim=384,
+        heads=8,
+        encoder_layers=4,
+        decoder_layers=4,
+        num_obs_tokens=16 * 14,
+        goal_dim=512,
+        chunk=10,
+        action_dim=7,
+        num_steps=10,
+    ),
+)
+
+VPM_PRESETS: dict[str, VPMConfig] = {"tiny": TINY_VPM, "svd": SVD_VPM}
+POLICY_PRESETS: dict[str, PolicyConfig] = {"tiny": TINY_POLICY, "vpp": VPP_POLICY}
+
+
+def vpm_preset(name: str) -> VPMConfig:
+    """The VPM preset called `name` (tiny, svd)."""
+    if name not in VPM_PRESETS:
+        raise ValueError(f"unknown VPM preset {name!r}; known: {sorted(VPM_PRESETS)}")
+    return VPM_PRESETS[name]
+
+
+def policy_preset(name: str) -> PolicyConfig:
+    """The Video Former + AGM preset called `name` (tiny, vpp)."""
+    if name not in POLICY_PRESETS:
+        raise ValueError(f"unknown policy preset {name!r}; known: {sorted(POLICY_PRESETS)}")
+    return POLICY_PRESETS[name]
+
+
+# ------------------------------------------------------------------------------- (de)serialisation
+
+
+def config_to_json(cfg: Any) -> dict[str, Any]:
+    """A JSON-safe dict of a (nested) preset dataclass."""
+
+    def conv(v: Any) -> Any:
+        if dataclasses.is_dataclass(v):
+            return {f.name: conv(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, tuple | list):
+            return [conv(x) for x in v]
+        return v
+
+    return conv(cfg)
+
+
+def config_from_json(cls: type, data: dict[str, Any], source: str) -> Any:
+    """Inverse of `config_to_json`; unknown or missing keys raise a ValueError naming them and `source`."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{source}: expected a JSON object for {cls.__name__}, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"{source}: unknown key(s) {unknown} for {cls.__name__}")
+    kwargs = {}
+    defaults = cls()
+    for name, value in data.items():
+        cur = getattr(defaults, name)
+        if dataclasses.is_dataclass(cur):
+            kwargs[name] = config_from_json(type(cur), value, f"{source}:{name}")
+        elif isinstance(cur, tuple):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def config_diff(expected: Any, actual: Any, prefix: str = "") -> list[str]:
+    """Dotted names of the fields where two preset dataclasses differ (recursing into nested ones)."""
+    out = []
+    for f in dataclasses.fields(expected):
+        a, b = getattr(expected, f.name), getattr(actual, f.name)
+        if dataclasses.is_dataclass(a):
+            out += config_diff(a, b, f"{prefix}{f.name}.")
+        elif isinstance(a, float) and isinstance(b, float):
+            if not math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-12):
+                out.append(f"{prefix}{f.name}: expected {a!r}, found {b!r}")
+        elif a != b:
+            out.append(f"{prefix}{f.name}: expected {a!r}, found {b!r}")
+    return out
+
+
+# ------------------------------------------------------------------------------------------ weight init
+
+
+def init_weights(module: nn.Module) -> None:
+    """The project's init for its own transformers (Video Former, AGM): trunc-normal(0.02) linears, unit norms.
+
+    The diffusers UNet and VAE keep diffusers' own initialisation (what a from-scratch SVD would use);
+    zero-initialised output projections are set by the modules that own them (`zero_init`).
+    """
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.trunc_normal_(m.weight, std=0.02)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.LayerNorm):
+            if m.weight is not None:
+                nn.init.ones_(m.weight)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.Embedding):
+            nn.init.normal_(m.weight, std=0.02)
+    for name, p in module.named_parameters():
+        if name.endswith("latents") or name.endswith("pos_emb") or name.endswith("time_emb"):
+            with torch.no_grad():
+                nn.init.normal_(p, std=0.02)
+    for m in module.modules():
+        if getattr(m, "zero_init", False) and isinstance(m, nn.Linear):
+            nn.init.zeros_(m.weight)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)

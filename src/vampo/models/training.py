@@ -1,0 +1,224 @@
+"""The supervised training loop shared by the model stages (VAE, VPM pretraining, AGM training).
+
+Resumable by construction: the randomness of step t (batch indices, σ, ε, dropout masks) comes from a
+generator seeded with (seed, t), so a resumed run replays exactly the steps an uninterrupted run would take.
+Checkpoints (safetensors) hold the trainable weights, the optimizer state, the global torch RNG state and
+the step; they are written to a temporary folder and swapped in, so a killed run never leaves a torn one.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+from vampo.runlog import RunLog
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT = "checkpoint"
+
+
+@dataclass
+class LoopConfig:
+    """Optimisation and bookkeeping of one training stage."""
+
+    steps: int = 200  # optimiser steps in total (a resumed run continues up to this)
+    batch_size: int = 8  # windows per step
+    lr: float = 1e-4  # AdamW learning rate (paper fine-tuning: 1e-4)
+    weight_decay: float = 0.0  # AdamW decoupled weight decay
+    warmup_steps: int = 0  # linear lr warm-up, then constant
+    grad_clip: float = 1.0  # max global grad norm (0 disables)
+    log_every: int = 10  # steps between metrics.jsonl rows
+    checkpoint_every: int = 100  # steps between checkpoints (the last step always checkpoints)
+    seed: int = 0  # seeds init and the per-step generators
+    device: str = "auto"  # "auto" (cuda if available), "cpu" or "cuda"
+    tensorboard: bool = True  # also write TensorBoard event files
+    mixed_precision: str = "no"  # "no" or "bf16" (autocast of the forward pass; GPU-scale presets)
+    threads: int = 0  # torch CPU threads during the loop (0 = torch's default); 1 avoids oversubscription on busy CPUs
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {name!r}")
+    return torch.device(name)
+
+
+def step_generator(seed: int, step: int, device: torch.device | str = "cpu") -> torch.Generator:
+    """The generator of step `step`: all randomness of that step, independent of how the run got there."""
+    return torch.Generator(device=device).manual_seed(seed * 1_000_003 + step)
+
+
+def sample_indices(n: int, batch: int, g: torch.Generator) -> list[int]:
+    """`batch` indices drawn uniformly from [0, n) with g (i.i.d. minibatches)."""
+    if n < 1:
+        raise ValueError("the training dataset is empty")
+    return torch.randint(n, (batch,), generator=g, device=g.device).tolist()
+
+
+# ------------------------------------------------------------------------------------- checkpoint I/O
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, Tensor], dict[str, Any]]:
+    sd = opt.state_dict()
+    tensors, scalars = {}, {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            if isinstance(v, Tensor):
+                tensors[f"{pid}.{k}"] = v.detach().cpu().contiguous()
+            else:
+                scalars[f"{pid}.{k}"] = v
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def save_checkpoint(out: Path, step: int, module: nn.Module, opt: torch.optim.Optimizer, extra: dict | None = None):
+    """out/checkpoint/{weights,optimizer,rng}.safetensors + state.json, swapped in atomically."""
+    tmp = out / (CHECKPOINT + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    save_file(
+        {k: v.detach().cpu().contiguous().clone() for k, v in module.state_dict().items()},
+        str(tmp / "weights.safetensors"),
+    )
+    opt_tensors, opt_meta = _optimizer_tensors(opt)
+    save_file(opt_tensors, str(tmp / "optimizer.safetensors"))
+    rng = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        rng.update({f"cuda{i}": s for i, s in enumerate(torch.cuda.get_rng_state_all())})
+    save_file(rng, str(tmp / "rng.safetensors"))
+    (tmp / "state.json").write_text(json.dumps({"step": step, "optimizer": opt_meta, **(extra or {})}, indent=1))
+    final = out / CHECKPOINT
+    old = out / (CHECKPOINT + ".old")
+    if final.exists():
+        final.rename(old)
+    tmp.rename(final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def load_checkpoint(out: Path, module: nn.Module, opt: torch.optim.Optimizer) -> int:
+    """Restore weights, optimizer and RNG from out/checkpoint; returns the step it was taken at."""
+    ck = out / CHECKPOINT
+    for f in ("weights.safetensors", "optimizer.safetensors", "rng.safetensors", "state.json"):
+        if not (ck / f).is_file():
+            raise FileNotFoundError(f"cannot resume: missing {ck / f}")
+    from vampo.models.checkpoint import load_checked
+
+    device = next(module.parameters()).device
+    load_checked(
+        module, load_file(str(ck / "weights.safetensors"), device=str(device)), str(ck / "weights.safetensors")
+    )
+    state = json.loads((ck / "state.json").read_text())
+    tensors = load_file(str(ck / "optimizer.safetensors"), device=str(device))
+    per: dict[int, dict[str, Any]] = {}
+    for key, v in list(tensors.items()) + list(state["optimizer"]["scalars"].items()):
+        pid, name = key.split(".", 1)
+        per.setdefault(int(pid), {})[name] = v
+    for st in per.values():  # Adam keeps `step` on the CPU
+        if isinstance(st.get("step"), Tensor):
+            st["step"] = st["step"].cpu()
+    opt.load_state_dict({"state": per, "param_groups": state["optimizer"]["param_groups"]})
+    rng = load_file(str(ck / "rng.safetensors"))
+    torch.set_rng_state(rng["torch"])
+    if torch.cuda.is_available() and "cuda0" in rng:
+        torch.cuda.set_rng_state_all([rng[f"cuda{i}"] for i in range(torch.cuda.device_count()) if f"cuda{i}" in rng])
+    return int(state["step"])
+
+
+# ------------------------------------------------------------------------------------------------ loop
+
+StepFn = Callable[[int, torch.Generator], tuple[Tensor, dict[str, float], int]]
+
+
+def train_loop(
+    loop: LoopConfig,
+    module: nn.Module,
+    params: list[nn.Parameter],
+    step_fn: StepFn,
+    out: str | Path,
+    run_cfg: Any,
+    resume: bool = False,
+    desc: str = "train",
+    eval_fn: Callable[[int], dict[str, float]] | None = None,
+    eval_every: int = 0,
+) -> dict[str, float]:
+    """Run `loop.steps` AdamW steps of `step_fn(step, generator) -> (loss, metrics, items)` on `params`.
+
+    `module` is what checkpoints save/restore (its state dict). Returns the last logged metrics.
+    """
+    prev_threads = torch.get_num_threads()
+    if loop.threads:
+        torch.set_num_threads(loop.threads)
+    try:
+        return _train_loop(loop, module, params, step_fn, Path(out), run_cfg, resume, desc, eval_fn, eval_every)
+    finally:
+        torch.set_num_threads(prev_threads)
+
+
+def _train_loop(loop, module, params, step_fn, out, run_cfg, resume, desc, eval_fn, eval_every) -> dict[str, float]:
+    device = next(module.parameters()).device
+    if loop.mixed_precision not in ("no", "bf16"):
+        raise ValueError(f"loop.mixed_precision must be 'no' or 'bf16', got {loop.mixed_precision!r}")
+    opt = torch.optim.AdamW(params, lr=loop.lr, weight_decay=loop.weight_decay)
+    start = 0
+    if resume:
+        if (out / CHECKPOINT).exists():
+            start = load_checkpoint(out, module, opt)
+            log.info("resumed %s from step %d", out, start)
+        else:
+            log.warning("--resume given but %s has no checkpoint; starting from step 0", out)
+    elif (out / CHECKPOINT).exists():
+        raise ValueError(f"{out} already holds a checkpoint; pass --resume to continue it or pick a new --out")
+    runlog = RunLog(out, run_cfg, tensorboard=loop.tensorboard)
+    runlog.truncate_after(start)
+    last: dict[str, float] = {}
+    t0, seen = time.perf_counter(), 0
+    bar = tqdm(range(start, loop.steps), initial=start, total=loop.steps, desc=desc, dynamic_ncols=True)
+    module.train()
+    for step in bar:
+        lr = loop.lr * min(1.0, (step + 1) / loop.warmup_steps) if loop.warmup_steps else loop.lr
+        for group in opt.param_groups:
+            group["lr"] = lr
+        g = step_generator(loop.seed, step, device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=loop.mixed_precision == "bf16"):
+            loss, metrics, items = step_fn(step, g)
+        if not math.isfinite(float(loss.detach())):
+            raise FloatingPointError(f"{desc}: loss is {float(loss.detach())} at step {step}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = torch.nn.utils.clip_grad_norm_(params, loop.grad_clip if loop.grad_clip > 0 else float("inf"))
+        opt.step()
+        seen += items
+        done = step + 1
+        if done % loop.log_every == 0 or done == loop.steps:
+            dt = time.perf_counter() - t0
+            last = {
+                "loss": float(loss.detach()),
+                "grad_norm": float(gnorm),
+                "lr": lr,
+                "items_per_s": seen / max(dt, 1e-9),
+            }
+            last.update(metrics)
+            if eval_fn is not None and eval_every and (done % eval_every == 0 or done == loop.steps):
+                module.eval()
+                last.update(eval_fn(done))
+                module.train()
+            runlog.log(done, **last)
+            bar.set_postfix(loss=f"{float(loss.detach()):.4f}", it_s=f"{seen / max(dt, 1e-9):.1f}")
+        if done % loop.checkpoint_every == 0 or done == loop.steps:
+            save_checkpoint(out, done, module, opt)
+    module.eval()
+    runlog.close()
+    return last

@@ -1,0 +1,67 @@
+"""Video Former: a perceiver resampler with temporal attention over first-step VPM features (VPP).
+
+tokens (B, F, N, C_in) → MLP C_in → hidden → D, + time embedding
+per layer: learned latents (L per frame) cross-attend to [frame tokens ‖ latents]  (perceiver)
+           latents self-attend across frames (temporal)  → FFN
+→ (B, F·L, D)       (vpp: (B, 16·14 = 224, 384) from (B, 16, 512, 2560) two-camera tokens)
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from vampo.models.layers import Attention, FeedForward
+from vampo.models.presets import VideoFormerConfig, init_weights
+
+
+class _Layer(nn.Module):
+    def __init__(self, cfg: VideoFormerConfig):
+        super().__init__()
+        d = cfg.dim
+        self.norm_x = nn.LayerNorm(d)
+        self.norm_lat = nn.LayerNorm(d)
+        self.cross = Attention(d, cfg.heads, inner_dim=cfg.latent_dim)
+        self.norm_t = nn.LayerNorm(d)
+        self.temporal = Attention(d, cfg.heads, inner_dim=cfg.latent_dim)
+        self.norm_ff = nn.LayerNorm(d)
+        self.ff = FeedForward(d, cfg.ff_mult)
+
+    def forward(self, x: Tensor, lat: Tensor, b: int, f: int) -> Tensor:
+        # x (B·F, N, D) frame tokens; lat (B·F, L, D) latents
+        ln = self.norm_lat(lat)
+        lat = lat + self.cross(ln, torch.cat([self.norm_x(x), ln], dim=1))  # perceiver: kv = [x ‖ latents]
+        n_lat, d = lat.shape[1:]
+        t = lat.reshape(b, f, n_lat, d).transpose(1, 2).reshape(b * n_lat, f, d)  # (B·L, F, D)
+        t = t + self.temporal(self.norm_t(t))
+        lat = t.reshape(b, n_lat, f, d).transpose(1, 2).reshape(b * f, n_lat, d)  # (B·F, L, D)
+        return lat + self.ff(self.norm_ff(lat))
+
+
+class VideoFormer(nn.Module):
+    """(B, F, N, C_in) feature tokens → (B, F·L, D) condition tokens for the AGM."""
+
+    def __init__(self, cfg: VideoFormerConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.proj_in = nn.Sequential(
+            nn.Linear(cfg.input_dim, cfg.mlp_hidden_dim), nn.GELU(), nn.Linear(cfg.mlp_hidden_dim, cfg.dim)
+        )
+        self.time_emb = nn.Parameter(torch.zeros(cfg.num_frames, 1, cfg.dim))  # (F, 1, D)
+        self.latents = nn.Parameter(torch.zeros(cfg.num_latents, cfg.dim))  # (L, D)
+        self.layers = nn.ModuleList(_Layer(cfg) for _ in range(cfg.depth))
+        self.norm_out = nn.LayerNorm(cfg.dim)
+        init_weights(self)
+
+    def forward(self, tokens: Tensor) -> Tensor:
+        if tokens.ndim != 4 or tokens.shape[-1] != self.cfg.input_dim:
+            raise ValueError(f"Video Former input must be (B, F, N, {self.cfg.input_dim}), got {tuple(tokens.shape)}")
+        b, f, n, _ = tokens.shape
+        if f > self.cfg.num_frames:
+            raise ValueError(f"Video Former has a time embedding for {self.cfg.num_frames} frames, got {f}")
+        x = self.proj_in(tokens) + self.time_emb[:f]  # (B, F, N, D)
+        x = x.reshape(b * f, n, self.cfg.dim)  # (B·F, N, D)
+        lat = (self.latents[None] + self.time_emb[:f]).repeat(b, 1, 1)  # (B·F, L, D)
+        for layer in self.layers:
+            lat = layer(x, lat, b, f)
+        return self.norm_out(lat).reshape(b, f * self.cfg.num_latents, self.cfg.dim)  # (B, F·L, D)

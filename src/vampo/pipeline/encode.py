@@ -1,0 +1,113 @@
+"""`vampo encode`: a CALVIN-layout split → latent cache (docs/interfaces.md), once, resumable.
+
+The GRPO targets x0 and the AGM's first-frame latents are fixed by this step: every window's static (and
+gripper) frames are resized to the VAE's sample size and encoded to the posterior mode × scaling factor.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch.utils.data import Dataset
+from tqdm.auto import tqdm
+
+from vampo.config import config_to_dict
+from vampo.models.training import pick_device
+from vampo.models.vae import encode_video, frames_to_tensor, load_vae
+
+log = logging.getLogger(__name__)
+
+STAGE = "encode"
+
+
+@dataclass
+class EncodeConfig:
+    """`vampo encode`: which split, which VAE, which windows."""
+
+    # CALVIN-layout split folder (the one holding ep_start_end_ids.npy).
+    data: str = ""
+    # VAE folder (diffusers layout) — or a VPM folder, whose `vae/` is used.
+    vae: str = ""
+    # Frames per window F (the VPM's clip length) and the stride between them.
+    num_frames: int = 8
+    frame_stride: int = 1
+    # Action chunk K stored with each window (the AGM's target).
+    action_chunk: int = 10
+    # Only windows inside a language annotation (what the VPM/AGM train on).
+    annotated_only: bool = True
+    # Also encode the gripper camera (`latents_gripper`; the AGM needs it).
+    gripper: bool = True
+    # Windows per shard file (the unit of resumption) and per VAE batch.
+    shard_size: int = 256
+    batch_size: int = 16
+    # Keep every k-th window (neighbouring windows overlap in F − 1 frames; near-duplicates for training).
+    every: int = 1
+    # Encode at most this many windows (0 = all), e.g. for smoke runs.
+    limit: int = 0
+    device: str = "auto"
+
+
+class _Subsample(Dataset):
+    """Windows 0, k, 2k, … of `base`, at most `n` of them."""
+
+    def __init__(self, base: Dataset, every: int, n: int = 0):
+        if every < 1:
+            raise ValueError(f"encode config key 'every' must be >= 1, got {every}")
+        self.base, self.every = base, every
+        total = -(-len(base) // every)
+        self.n = min(n, total) if n else total
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> Any:
+        return self.base[i * self.every]
+
+
+def encode(cfg: EncodeConfig, out: str | Path, resume: bool = False, dataset: Dataset | None = None) -> Path:
+    """Write the latent cache of `cfg.data` to `out`; returns the folder."""
+    from vampo.data.latents import encode_windows
+
+    out = Path(out)
+    device = pick_device(cfg.device)
+    if not cfg.vae:
+        raise ValueError("encode config key 'vae' is empty: give a VAE (or VPM) folder")
+    vae_dir = Path(cfg.vae) / "vae" if (Path(cfg.vae) / "vae").is_dir() else Path(cfg.vae)
+    vae = load_vae(vae_dir).to(device)
+    if dataset is None:
+        if not cfg.data:
+            raise ValueError("encode config key 'data' is empty: give a CALVIN-layout split folder")
+        from vampo.data.calvin import CalvinWindows
+
+        dataset = CalvinWindows(
+            cfg.data,
+            num_frames=cfg.num_frames,
+            frame_stride=cfg.frame_stride,
+            action_chunk=cfg.action_chunk,
+            annotated_only=cfg.annotated_only,
+        )
+    if cfg.limit or cfg.every > 1:
+        dataset = _Subsample(dataset, cfg.every, cfg.limit)
+    size = vae.config.sample_size
+
+    @torch.no_grad()
+    def encode_frames(frames: torch.Tensor) -> torch.Tensor:
+        return encode_video(vae, frames_to_tensor(frames, size).to(device))  # (N, F, C, h, w)
+
+    source = {**config_to_dict(cfg), "vae_scaling_factor": float(vae.config.scaling_factor)}
+    source.pop("device")
+    return encode_windows(
+        dataset,
+        encode_frames,
+        out,
+        shard_size=cfg.shard_size,
+        batch_size=cfg.batch_size,
+        gripper=cfg.gripper,
+        resume=resume,
+        source=source,
+        progress=lambda it: tqdm(it, desc="encode (shards)", dynamic_ncols=True),
+    )

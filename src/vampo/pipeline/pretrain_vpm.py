@@ -1,0 +1,187 @@
+"""Stage 1: pretrain the VPM with L_video on a latent cache (`vampo pretrain-vpm`).
+
+    L_video = E_{σ,ε} λ(σ)·||D_θ(x0 + σε, σ, c) − x0||²,  ln σ ~ N(0.7, 1.6²),  λ = (σ²+1)/σ²   (SVD, DESIGN §4)
+
+x0 = the cache's `latents` (B, F, C, h, w); c = {first_latent: x0[:, 0], text: lang_emb as one token}, with the
+text zeroed for `text_dropout` of the samples (unconditional branch for classifier-free guidance).
+Writes OUT/config.yaml, metrics.jsonl, tb/, checkpoint/ (resumable) and OUT/vpm/ (diffusers layout).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+from torch.utils.data import Dataset
+
+from vampo.diffusion import SVD_VPRED, denoising_loss, hybrid_sample, karras_sigmas
+from vampo.models.presets import vpm_preset
+from vampo.models.text import build_text_encoder
+from vampo.models.training import LoopConfig, pick_device, sample_indices, train_loop
+from vampo.models.vae import load_vae, vae_config_of
+from vampo.models.vpm import VideoPredictionModel
+
+log = logging.getLogger(__name__)
+
+STAGE = "pretrain_vpm"
+
+
+@dataclass
+class PretrainVPMConfig:
+    """`vampo pretrain-vpm`: model source, data, SFT loss settings and the loop."""
+
+    # VPM preset name (tiny, svd) to initialise from scratch, or a diffusers-layout VPM folder to fine-tune.
+    init: str = "tiny"
+    # A VAE folder (from `vampo train-vae`) bundled into the saved VPM; None keeps the init's VAE (if any).
+    vae: str | None = None
+    # Latent cache folder (`vampo encode`).
+    latents: str = ""
+    # Local CLIP text model folder, for VPMs conditioned on CLIP (svd preset); MiniLM VPMs use `lang_emb`.
+    clip_path: str | None = None
+    # Fraction of samples whose text is zeroed (VPP/SVD fine-tuning: 5 %, for classifier-free guidance).
+    text_dropout: float = 0.05
+    # A separate held-out latent cache (e.g. the validation split); when set, all of `latents` is trained on.
+    heldout_latents: str | None = None
+    # Windows held out from the end of the cache for the ODE-sample evaluation (0 = no evaluation).
+    heldout: int = 16
+    # Steps between held-out evaluations (0 = only at the end).
+    eval_every: int = 0
+    # Sampling steps of the held-out ODE evaluation (the VPM's own schedule when 0).
+    eval_steps: int = 0
+    # Recompute UNet activations in the backward pass (diffusers gradient checkpointing; SVD scale).
+    gradient_checkpointing: bool = False
+    loop: LoopConfig = field(default_factory=lambda: LoopConfig(lr=1e-4))
+
+
+def build_vpm(init: str, vae: str | None = None, seed: int = 0) -> VideoPredictionModel:
+    """A fresh VPM of preset `init` (seeded) or a loaded checkpoint folder; `vae` replaces its VAE."""
+    if Path(init).is_dir():
+        vpm = VideoPredictionModel.from_pretrained(init, with_vae=vae is None and (Path(init) / "vae").is_dir())
+    else:
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            vpm = VideoPredictionModel.from_config(vpm_preset(init), with_vae=vae is None)
+    if vae is not None:
+        v = load_vae(vae)
+        cfg = vpm.cfg
+        cfg = replace(cfg, vae=vae_config_of(v), cond=replace(cfg.cond, first_latent_scale=1 / v.config.scaling_factor))
+        vpm = VideoPredictionModel(vpm.unet, cfg, v)
+    return vpm
+
+
+def cond_from_batch(batch: dict[str, Any], device: torch.device, text_encoder: Any = None) -> dict[str, Tensor]:
+    """VPM cond from a latent-cache batch: first_latent = frame 0 (B, C, h, w), text tokens (B, L, D).
+
+    Text is `lang_emb` as one token (MiniLM VPMs), or the CLIP tokens of `lang` when a CLIP encoder is given.
+    """
+    latents = batch["latents"].to(device)  # (B, F, C, h, w)
+    if text_encoder is not None and text_encoder.kind == "clip":
+        text = text_encoder(list(batch["lang"]))[0].to(device)  # (B, 20, 512)
+    else:
+        text = batch["lang_emb"].to(device).float()[:, None, :]  # (B, 1, D)
+    return {"first_latent": latents[:, 0], "text": text}
+
+
+def drop_text(cond: dict[str, Tensor], p: float, g: torch.Generator) -> dict[str, Tensor]:
+    """Zero the text of each sample with probability p (the unconditional prompt is all zeros)."""
+    if p <= 0:
+        return cond
+    keep = (torch.rand(cond["text"].shape[0], generator=g, device=g.device) >= p).to(cond["text"].dtype)
+    return {**cond, "text": cond["text"] * keep[:, None, None]}
+
+
+def _batch(ds: Dataset, idx: list[int]) -> dict[str, Tensor]:
+    from vampo.data.latents import collate_latents
+
+    return collate_latents([ds[i] for i in idx])
+
+
+@torch.no_grad()
+def heldout_l1(
+    vpm: VideoPredictionModel,
+    ds: Dataset,
+    indices: list[int],
+    seed: int = 0,
+    num_steps: int = 0,
+    text_encoder: Any = None,
+) -> dict[str, float]:
+    """Latent L1 of ODE samples vs the expert clip, and of the copy-first-frame baseline, on held-out windows."""
+    if not indices:
+        return {}
+    device = next(vpm.parameters()).device
+    batch = _batch(ds, indices)
+    x0 = batch["latents"].to(device)  # (B, F, C, h, w)
+    cond = cond_from_batch(batch, device, text_encoder)
+    g = torch.Generator(device=device).manual_seed(seed)
+    sigmas = vpm.sigmas(device)
+    if num_steps:
+        c = vpm.cfg.cond
+        sigmas = karras_sigmas(num_steps, c.sigma_min, c.sigma_max, device=device)
+    x = sigmas[0] * torch.randn(x0.shape, generator=g, device=device)
+    pred = hybrid_sample(vpm, x, sigmas, cond, stochastic_steps=0).sample
+    copy = x0[:, :1].expand_as(x0)
+    future = slice(1, None)  # frame 0 is the conditioning frame itself
+    return {
+        "heldout_l1": float((pred[:, future] - x0[:, future]).abs().mean()),
+        "heldout_l1_copy_first": float((copy[:, future] - x0[:, future]).abs().mean()),
+    }
+
+
+def pretrain_vpm(cfg: PretrainVPMConfig, out: str | Path, resume: bool = False, dataset: Dataset | None = None):
+    """Run the stage; returns the final metrics (incl. held-out L1 vs copy-first-frame when heldout > 0)."""
+    out = Path(out)
+    device = pick_device(cfg.loop.device)
+    if dataset is None:
+        from vampo.data.latents import LatentDataset
+
+        if not cfg.latents:
+            raise ValueError("pretrain-vpm config key 'latents' is empty: give the latent cache folder")
+        dataset = LatentDataset(cfg.latents)
+    n = len(dataset)
+    if cfg.heldout_latents:
+        from vampo.data.latents import LatentDataset
+
+        train_n, eval_ds = n, LatentDataset(cfg.heldout_latents)
+        held = list(range(min(cfg.heldout, len(eval_ds)) if cfg.heldout else len(eval_ds)))
+    else:
+        if cfg.heldout >= n:
+            raise ValueError(f"heldout={cfg.heldout} leaves no training windows out of {n}")
+        train_n, eval_ds = n - cfg.heldout, dataset
+        held = list(range(train_n, n))
+    vpm = build_vpm(cfg.init, cfg.vae, cfg.loop.seed).to(device)
+    params = [p for p in vpm.unet.parameters() if p.requires_grad]
+    if cfg.gradient_checkpointing:
+        vpm.unet.enable_gradient_checkpointing()
+    c = vpm.cfg.cond
+    text_encoder = build_text_encoder(c.text_encoder, c.text_dim, c.text_tokens, cfg.clip_path)
+    if c.text_encoder == "clip":
+        text_encoder.to(device)
+
+    def step(i: int, g: torch.Generator):
+        batch = _batch(dataset, sample_indices(train_n, cfg.loop.batch_size, g))
+        x0 = batch["latents"].to(device)
+        cond = drop_text(cond_from_batch(batch, device, text_encoder), cfg.text_dropout, g)
+        return denoising_loss(vpm, x0, cond, SVD_VPRED, generator=g), {}, x0.shape[0]
+
+    def evaluate(i: int) -> dict[str, Any]:
+        with torch.no_grad():
+            return heldout_l1(vpm, eval_ds, held, cfg.loop.seed, cfg.eval_steps, text_encoder)
+
+    metrics = train_loop(
+        cfg.loop,
+        vpm.unet,
+        params,
+        step,
+        out,
+        cfg,
+        resume,
+        desc="pretrain-vpm",
+        eval_fn=evaluate if held else None,
+        eval_every=cfg.eval_every or cfg.loop.steps,
+    )
+    vpm.save_pretrained(out / "vpm")
+    return metrics

@@ -1,0 +1,132 @@
+"""Stage 2/4: train the Video Former + AGM on first-step features of a frozen VPM (`vampo train-agm`).
+
+    L_action = E_{σ,ε} λ(σ)·||D_φ(a + σε, σ, c_a) − a||²,  ln σ ~ N(−1.2, 1.2²), σ_data = 0.5  (EDM)
+
+c_a = (Video Former(first-step features of both cameras), goal = lang_emb). Features come from ONE VPM
+forward at σ_0 = 700 from a fresh x_T per window and step (as VPP trains), computed under no_grad.
+Writes OUT/config.yaml, metrics.jsonl, tb/, checkpoint/ (resumable) and OUT/policy/ (VideoActionPolicy).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+from torch.utils.data import Dataset
+
+from vampo.models.policy import VideoActionPolicy
+from vampo.models.presets import policy_preset
+from vampo.models.text import build_text_encoder
+from vampo.models.training import LoopConfig, pick_device, sample_indices, train_loop
+from vampo.models.vpm import VideoPredictionModel
+
+log = logging.getLogger(__name__)
+
+STAGE = "train_agm"
+
+
+@dataclass
+class TrainAGMConfig:
+    """`vampo train-agm`: the frozen VPM, the policy preset, data and the loop."""
+
+    # Diffusers-layout VPM folder (from `vampo pretrain-vpm` or GRPO post-training).
+    vpm: str = ""
+    # Policy (Video Former + AGM) preset: tiny, vpp.
+    policy: str = "tiny"
+    # Latent cache folder with `latents_gripper` (`vampo encode` with gripper=true).
+    latents: str = ""
+    # A separate held-out latent cache (e.g. the validation split); when set, all of `latents` is trained on.
+    heldout_latents: str | None = None
+    # Windows held out from the end of the cache for the action-MSE evaluation (0 = none).
+    heldout: int = 16
+    # Local CLIP text model folder, for VPMs conditioned on CLIP (vpp); MiniLM VPMs use `lang_emb`.
+    clip_path: str | None = None
+    # Copy the VPM into OUT/policy/vpm (a self-contained policy folder; turn off at SVD scale).
+    save_vpm: bool = True
+    loop: LoopConfig = field(default_factory=lambda: LoopConfig(lr=1e-4, batch_size=16))
+
+
+class _Heads(nn.Module):
+    """The trainable part of the policy, as one module for checkpoints."""
+
+    def __init__(self, policy: VideoActionPolicy):
+        super().__init__()
+        self.video_former = policy.video_former
+        self.agm = policy.agm
+
+
+def _inputs(policy: VideoActionPolicy, batch: dict, device: torch.device):
+    from vampo.data.latents import collate_latents
+
+    b = collate_latents(batch)
+    if "latents_gripper" not in b and len(policy.cfg.cameras) > 1:
+        raise ValueError("the latent cache has no 'latents_gripper'; re-encode with gripper=true")
+    first = [b["latents"][:, 0].to(device)]
+    if len(policy.cfg.cameras) > 1:
+        first.append(b["latents_gripper"][:, 0].to(device))
+    clip = policy.vpm.cfg.cond.text_encoder == "clip"
+    tokens, goal = policy.text(list(b["lang"]) if clip else b["lang_emb"].float())
+    return first, tokens, goal, b["actions"].to(device).float()
+
+
+def train_agm(cfg: TrainAGMConfig, out: str | Path, resume: bool = False, dataset: Dataset | None = None):
+    """Run the stage; returns the final metrics (incl. held-out action MSE of 10-step samples)."""
+    out = Path(out)
+    device = pick_device(cfg.loop.device)
+    if dataset is None:
+        from vampo.data.latents import LatentDataset
+
+        if not cfg.latents:
+            raise ValueError("train-agm config key 'latents' is empty: give the latent cache folder")
+        dataset = LatentDataset(cfg.latents)
+    if not cfg.vpm:
+        raise ValueError("train-agm config key 'vpm' is empty: give a VPM checkpoint folder")
+    n = len(dataset)
+    if cfg.heldout_latents:
+        from vampo.data.latents import LatentDataset
+
+        train_n, eval_ds = n, LatentDataset(cfg.heldout_latents)
+        held = list(range(min(cfg.heldout, len(eval_ds)) if cfg.heldout else len(eval_ds)))
+    else:
+        if cfg.heldout >= n:
+            raise ValueError(f"heldout={cfg.heldout} leaves no training windows out of {n}")
+        train_n, eval_ds = n - cfg.heldout, dataset
+        held = list(range(train_n, n))
+    vpm = VideoPredictionModel.from_pretrained(cfg.vpm).to(device).requires_grad_(False)
+    with torch.random.fork_rng():
+        torch.manual_seed(cfg.loop.seed)
+        c = vpm.cfg.cond
+        text = build_text_encoder(c.text_encoder, c.text_dim, c.text_tokens, cfg.clip_path)
+        policy = VideoActionPolicy(vpm, policy_preset(cfg.policy), text).to(device)
+    heads = _Heads(policy)
+
+    def step(i: int, g: torch.Generator):
+        first, tokens, goal, actions = _inputs(
+            policy, [dataset[j] for j in sample_indices(train_n, cfg.loop.batch_size, g)], device
+        )
+        return policy.loss(first, tokens, goal, actions, g), {}, actions.shape[0]
+
+    @torch.no_grad()
+    def evaluate(i: int) -> dict[str, float]:
+        first, tokens, goal, actions = _inputs(policy, [eval_ds[j] for j in held], device)
+        g = torch.Generator(device=device).manual_seed(cfg.loop.seed)
+        pred = policy.agm.sample(policy.agm_cond(policy.features(first, tokens, g), goal), g)
+        return {"heldout_action_mse": float(((pred - actions) ** 2).mean())}
+
+    metrics = train_loop(
+        cfg.loop,
+        heads,
+        policy.trainable_parameters(),
+        step,
+        out,
+        cfg,
+        resume,
+        desc="train-agm",
+        eval_fn=evaluate if held else None,
+        eval_every=cfg.loop.steps,
+    )
+    policy.save_pretrained(out / "policy", save_vpm=cfg.save_vpm)
+    return metrics

@@ -1,0 +1,124 @@
+"""Text encoders (MiniLM embedding, local CLIP) and the VideoActionPolicy: batched actions, save/load."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from vampo.models import CLIPText, SentenceEmbeddingText, VideoActionPolicy, VideoPredictionModel
+from vampo.models.presets import TINY_POLICY, AGMConfig, ConditioningConfig, PolicyConfig, UNetConfig, VPMConfig
+
+
+def _obs(n=3, seed=0):
+    rng = np.random.default_rng(seed)
+    return {
+        "rgb_static": rng.integers(0, 256, (n, 200, 200, 3), dtype=np.uint8),
+        "rgb_gripper": rng.integers(0, 256, (n, 84, 84, 3), dtype=np.uint8),
+    }
+
+
+def _tiny_clip_dir(path):
+    """A CLIP text model + tokenizer small enough to build in a test, saved in the transformers layout."""
+    from transformers import CLIPTextConfig, CLIPTextModelWithProjection, CLIPTokenizer
+
+    letters = [chr(c) for c in range(ord("a"), ord("z") + 1)]
+    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
+    for t in letters + [c + "</w>" for c in letters]:
+        vocab[t] = len(vocab)
+    path.mkdir(parents=True)
+    (path / "vocab.json").write_text(json.dumps(vocab))
+    (path / "merges.txt").write_text("#version: 0.2\n")
+    CLIPTokenizer(str(path / "vocab.json"), str(path / "merges.txt")).save_pretrained(str(path))
+    cfg = CLIPTextConfig(
+        vocab_size=len(vocab),
+        hidden_size=32,
+        intermediate_size=37,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        max_position_embeddings=32,
+        projection_dim=16,
+        bos_token_id=0,
+        eos_token_id=1,
+        pad_token_id=1,
+    )
+    torch.manual_seed(0)
+    CLIPTextModelWithProjection(cfg).save_pretrained(str(path))
+
+
+def test_minilm_tokens_and_goal():
+    enc = SentenceEmbeddingText()
+    e = torch.randn(5, 384)
+    tokens, goal = enc(e)
+    assert tokens.shape == (5, 1, 384) and torch.equal(tokens[:, 0], e) and torch.equal(goal, e)
+    with pytest.raises(ValueError, match="384"):
+        enc(torch.randn(5, 512))
+
+
+def test_clip_from_local_path_feeds_the_vpm(tmp_path):
+    _tiny_clip_dir(tmp_path / "clip")
+    enc = CLIPText.from_pretrained(tmp_path / "clip", max_length=20)
+    tokens, goal = enc(["open the drawer", "push the block"])
+    assert tokens.shape == (2, 20, 32) and goal.shape == (2, 16)
+    again, _ = CLIPText.from_pretrained(tmp_path / "clip")(["open the drawer", "push the block"])
+    assert torch.equal(tokens, again)
+    cfg = VPMConfig(
+        unet=UNetConfig(cross_attention_dim=64),
+        cond=ConditioningConfig(text_encoder="clip", text_dim=32, text_tokens=20, text_repeat=2),
+    )
+    vpm = VideoPredictionModel.from_config(cfg, with_vae=False)
+    with torch.no_grad():
+        d = vpm(torch.randn(2, 2, 4, 16, 16), 2.0, {"first_latent": torch.randn(2, 4, 16, 16), "text": tokens})
+    assert d.shape == (2, 2, 4, 16, 16)
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        CLIPText.from_pretrained(tmp_path / "missing")
+
+
+@pytest.mark.slow
+def test_minilm_embeds_strings_offline():
+    e = SentenceEmbeddingText.embed_strings(["open the drawer", "open the drawer", "turn on the light"])
+    assert e.shape == (3, 384) and torch.allclose(e[0], e[1]) and torch.allclose(e.norm(dim=1), torch.ones(3))
+
+
+def test_predict_actions_batched(tiny_policy):
+    lang = np.random.default_rng(0).standard_normal((3, 384)).astype(np.float32)
+    a = tiny_policy.predict_actions(_obs(3), lang, torch.Generator().manual_seed(0))
+    b = tiny_policy.predict_actions(_obs(3), lang, torch.Generator().manual_seed(0))
+    assert a.shape == (3, 10, 7) and torch.equal(a, b)
+    assert a.abs().max() <= 1 and set(a[..., -1].unique().tolist()) <= {-1.0, 1.0}
+    with pytest.raises(ValueError, match="rgb_gripper"):
+        tiny_policy.predict_actions({"rgb_static": _obs(3)["rgb_static"]}, lang)
+
+
+def test_policy_loss_backward_reaches_only_the_heads(tiny_policy):
+    first = [torch.randn(2, 4, 16, 16), torch.randn(2, 4, 16, 16)]
+    tokens, goal = tiny_policy.text(torch.randn(2, 384))
+    loss = tiny_policy.loss(first, tokens, goal, torch.rand(2, 10, 7) * 2 - 1, torch.Generator().manual_seed(0))
+    loss.backward()
+    assert all(p.grad is not None for p in tiny_policy.trainable_parameters())
+    assert all(p.grad is None for p in tiny_policy.vpm.unet.parameters())
+    tiny_policy.zero_grad(set_to_none=True)
+
+
+def test_policy_save_load_bit_identical(tmp_path, tiny_policy):
+    tiny_policy.save_pretrained(tmp_path / "policy")
+    back = VideoActionPolicy.from_pretrained(tmp_path / "policy", expected=TINY_POLICY)
+    lang = torch.randn(2, 384)
+    a = tiny_policy.predict_actions(_obs(2), lang, torch.Generator().manual_seed(4))
+    b = back.predict_actions(_obs(2), lang, torch.Generator().manual_seed(4))
+    assert torch.equal(a, b)
+    wrong = PolicyConfig(video_former=TINY_POLICY.video_former, agm=AGMConfig(num_obs_tokens=32, heads=2))
+    with pytest.raises(ValueError, match="agm.heads: expected 2, found 4"):
+        VideoActionPolicy.from_pretrained(tmp_path / "policy", expected=wrong)
+    (tmp_path / "policy" / "agm" / "model.safetensors").unlink()
+    with pytest.raises(FileNotFoundError, match="agm/model.safetensors"):
+        VideoActionPolicy.from_pretrained(tmp_path / "policy")
+
+
+def test_inconsistent_policy_config_names_fields(tiny_vpm):
+    bad = PolicyConfig(video_former=TINY_POLICY.video_former, agm=AGMConfig(num_obs_tokens=7, dim=32))
+    with pytest.raises(ValueError) as e:
+        VideoActionPolicy(tiny_vpm, bad)
+    assert "agm.dim" in str(e.value) and "agm.num_obs_tokens" in str(e.value)

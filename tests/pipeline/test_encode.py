@@ -1,0 +1,39 @@
+"""`vampo encode`: a tiny VAE turns windows into a latent cache with the documented keys and shapes."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from vampo.data.latents import LatentDataset
+from vampo.models.presets import TINY_VPM, VAEConfig
+from vampo.models.synthetic import SyntheticWindows
+from vampo.models.vae import build_vae, encode_video, frames_to_tensor
+from vampo.pipeline.encode import EncodeConfig, encode
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread: 2 threads on a shared 2-core machine oversubscribe badly."""
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+
+def test_encode_writes_scaled_latents(tmp_path):
+    torch.manual_seed(0)
+    vae = build_vae(VAEConfig(scaling_factor=0.5)).eval()
+    vae.save_pretrained(tmp_path / "vpm" / "vae")  # a VPM folder: its vae/ is used
+    ds = SyntheticWindows(n=5, num_frames=2, size=48)
+    cfg = EncodeConfig(vae=str(tmp_path / "vpm"), shard_size=4, batch_size=2, limit=3, device="cpu")
+    encode(cfg, tmp_path / "cache", dataset=ds)
+    cache = LatentDataset(tmp_path / "cache")
+    assert len(cache) == 3
+    item = cache[1]
+    assert item["latents"].shape == (2, 4, 16, 16) == item["latents_gripper"].shape
+    assert item["actions"].shape == (10, 7) and item["lang_emb"].shape == (384,) and item["robot_obs"].shape == (15,)
+    with torch.no_grad():
+        expect = encode_video(vae, frames_to_tensor(ds[1]["rgb_static"][None], TINY_VPM.vae.sample_size))[0]
+    assert torch.allclose(item["latents"], expect, atol=1e-6)
+    assert cache.meta["source"]["vae_scaling_factor"] == 0.5

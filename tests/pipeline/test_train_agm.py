@@ -1,0 +1,55 @@
+"""`vampo train-agm`: L_action on first-step features of a frozen VPM; policy folder; exact resume."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from vampo.data.latents import encode_windows
+from vampo.models import VideoActionPolicy, VideoPredictionModel
+from vampo.models.presets import TINY_POLICY, TINY_VPM
+from vampo.models.synthetic import SyntheticWindows
+from vampo.models.training import LoopConfig
+from vampo.models.vae import encode_video, frames_to_tensor
+from vampo.pipeline.train_agm import TrainAGMConfig, train_agm
+from vampo.runlog import read_metrics
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread: 2 threads on a shared 2-core machine oversubscribe badly."""
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+
+def test_train_agm_and_resume(tmp_path):
+    torch.manual_seed(0)
+    vpm = VideoPredictionModel.from_config(TINY_VPM).eval()
+    vpm.save_pretrained(tmp_path / "vpm")
+
+    @torch.no_grad()
+    def enc(frames):
+        return encode_video(vpm.vae, frames_to_tensor(frames, 64))
+
+    encode_windows(SyntheticWindows(n=8, num_frames=2, size=64), enc, tmp_path / "c", shard_size=8)
+    frozen = {k: v.clone() for k, v in vpm.unet.state_dict().items()}
+
+    def cfg(steps):
+        loop = LoopConfig(
+            steps=steps, batch_size=2, log_every=1, checkpoint_every=1, device="cpu", tensorboard=False, threads=1
+        )
+        return TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, loop=loop)
+
+    m = train_agm(cfg(2), tmp_path / "a")
+    assert "heldout_action_mse" in m and [r["step"] for r in read_metrics(tmp_path / "a" / "metrics.jsonl")] == [1, 2]
+    policy = VideoActionPolicy.from_pretrained(tmp_path / "a" / "policy", expected=TINY_POLICY)
+    assert all(torch.equal(frozen[k], v) for k, v in policy.vpm.unet.state_dict().items())  # the VPM stayed frozen
+    train_agm(cfg(1), tmp_path / "b")
+    train_agm(cfg(2), tmp_path / "b", resume=True)
+    wa = load_file(str(tmp_path / "a" / "checkpoint" / "weights.safetensors"))
+    wb = load_file(str(tmp_path / "b" / "checkpoint" / "weights.safetensors"))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert not any(k.startswith("vpm") for k in wa)
