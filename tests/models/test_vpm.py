@@ -31,7 +31,17 @@ def _capture_unet_call(vpm, replace_output=None):
     return seen, (h1, h2)
 
 
-def test_unet_inputs_follow_svd_conditioning(tiny_vpm, make_cond):
+@pytest.fixture(scope="module")
+def svd_convention_vpm(tiny_vpm):
+    """The tiny UNet under SVD's own conventions (absolute latents, σ_data = 1), as real checkpoints use."""
+    from dataclasses import replace
+
+    cfg = replace(TINY_VPM, cond=replace(TINY_VPM.cond, residual=False, sigma_data=1.0, p_mean=0.7, p_std=1.6))
+    return VideoPredictionModel(tiny_vpm.unet, cfg).eval()
+
+
+def test_unet_inputs_follow_svd_conditioning(svd_convention_vpm, make_cond):
+    tiny_vpm = svd_convention_vpm
     cond = make_cond(2)
     x = torch.randn(2, 8, 4, 16, 16)
     sigma = torch.tensor([0.5, 30.0])
@@ -50,8 +60,9 @@ def test_unet_inputs_follow_svd_conditioning(tiny_vpm, make_cond):
     assert torch.allclose(seen["ids"], torch.tensor([[6.0, 127.0, 0.02]] * 2))
 
 
-def test_edm_v_prediction_scalings(tiny_vpm, make_cond):
+def test_edm_v_prediction_scalings(svd_convention_vpm, make_cond):
     """D = x/(σ²+1) − σ/√(σ²+1)·V for a known raw output V (SVD: σ_data = 1, v-prediction)."""
+    tiny_vpm = svd_convention_vpm
     cond = make_cond(3)
     x = torch.randn(3, 8, 4, 16, 16)
     sigma = torch.tensor([0.002, 1.0, 700.0])
@@ -190,3 +201,26 @@ def test_vpp_folder_without_vampo_json_gets_svd_conditioning(tmp_path):
     (tmp_path / "vpp" / "image_encoder").mkdir()  # other SVD pipeline parts are ignored
     back = VideoPredictionModel.from_pretrained(tmp_path / "vpp")
     assert back.cfg.cond == SVD_VPM.cond
+
+
+def test_residual_vpm_denoises_relative_to_the_first_frame():
+    """With cond.residual, D(x) = z_0 + D'(x − z_0): identity as σ → 0 and exactly a shift of the plain denoiser."""
+    from dataclasses import replace
+
+    from vampo.models.presets import TINY_VPM
+    from vampo.models.vpm import VideoPredictionModel
+
+    torch.manual_seed(0)
+    res = VideoPredictionModel.from_config(TINY_VPM, with_vae=False).eval()
+    plain_cfg = replace(TINY_VPM, cond=replace(TINY_VPM.cond, residual=False))
+    plain = VideoPredictionModel(res.unet, plain_cfg).eval()
+    f, c, h, w = res.latent_shape(4)
+    z0 = torch.randn(2, c, h, w)
+    cond = VideoPredictionModel.make_cond(z0, torch.randn(2, 1, TINY_VPM.cond.text_dim))
+    x = torch.randn(2, f, c, h, w)
+    with torch.no_grad():
+        sigma = torch.tensor([0.5, 3.0])
+        torch.testing.assert_close(res(x, sigma, cond), z0[:, None] + plain(x - z0[:, None], sigma, cond))
+        near = res(x, torch.full((2,), 1e-5), cond)
+    torch.testing.assert_close(near, x, atol=1e-3, rtol=0)
+    assert res.pre.sigma_data == TINY_VPM.cond.sigma_data and res.pre.prediction == "v"

@@ -19,7 +19,8 @@ vampo data generate --out runs/data --split validation --episodes 8 --seed 1
 vampo train-vae --preset full --out runs/vae data=runs/data/training
 vampo encode --preset full --out runs/cache data=runs/data/training vae=runs/vae/vae
 vampo encode --preset full --out runs/cache_val data=runs/data/validation vae=runs/vae/vae
-vampo pretrain-vpm --preset full --out runs/vpm latents=runs/cache heldout_latents=runs/cache_val vae=runs/vae/vae
+vampo pretrain-vpm --preset full --out runs/vpm latents=runs/cache heldout_latents=runs/cache_val vae=runs/vae/vae \\
+    loop.threads=2
 vampo train-agm --preset full --out runs/agm vpm=runs/vpm/vpm latents=runs/cache heldout_latents=runs/cache_val
 cp -r runs/agm/policy src/vampo/assets/tiny_policy"""
 

@@ -120,6 +120,15 @@ class ConditioningConfig:
     num_steps: int = 20
     sigma_min: float = 0.002
     sigma_max: float = 700.0
+    # Denoise the clip relative to its conditioning frame, D(x) = z_0 + D'(x − z_0): a tabletop clip is mostly
+    # its first frame, which a tiny CPU model would otherwise spend its whole budget learning to copy.
+    # SVD/VPP checkpoints predict absolute latents (False).
+    residual: bool = False
+    # EDM data std the scalings assume (SVD: 1 for absolute latents; ~0.1 for tabletop residual clips).
+    sigma_data: float = 1.0
+    # SFT noise distribution ln σ ~ N(p_mean, p_std²) (SVD fine-tuning: 0.7, 1.6); centred on σ_data's scale.
+    p_mean: float = 0.7
+    p_std: float = 1.6
     # Up-blocks whose outputs form the first-step feature (VPP: 0 and 1), resized to the largest and concatenated.
     feature_blocks: tuple[int, ...] = (0, 1)
     # Interpolation used to bring up_blocks[0]'s map to the feature resolution (VPP: ×2 upsampling).
@@ -225,7 +234,8 @@ class PolicyConfig:
 
 # --------------------------------------------------------------------------------------------- presets
 
-TINY_VPM = VPMConfig()
+# Residual clips of the built-in benchmark have std ≈ 0.096 (measured on the 48-episode training cache).
+TINY_VPM = VPMConfig(cond=ConditioningConfig(residual=True, sigma_data=0.1, p_mean=-1.6, p_std=1.6))
 
 SVD_VPM = VPMConfig(
     unet=UNetConfig(

@@ -19,7 +19,7 @@ import torch
 from diffusers import UNetSpatioTemporalConditionModel
 from torch import Tensor, nn
 
-from vampo.diffusion import SVD_VPRED, EDMDenoiser, HybridSample, hybrid_sample, karras_sigmas
+from vampo.diffusion import EDMDenoiser, HybridSample, Preconditioning, hybrid_sample, karras_sigmas
 from vampo.models.checkpoint import (
     CONFIG,
     DIFFUSERS_WEIGHTS,
@@ -113,17 +113,26 @@ def check_cond(cond: Any, x: Tensor) -> None:
 
 
 class VideoPredictionModel(EDMDenoiser):
-    """SVD VPM as an `EDMDenoiser(SVD_VPRED)`: `vpm(x, sigma, cond) -> denoised`, x (B, F, C, h, w).
+    """SVD VPM as a v-prediction `EDMDenoiser`: `vpm(x, sigma, cond) -> denoised`, x (B, F, C, h, w).
 
     `vae` (frozen, optional) travels with the checkpoint; only `unet` parameters are trained.
     """
 
     def __init__(self, unet: UNetSpatioTemporalConditionModel, cfg: VPMConfig, vae: VAE | None = None):
-        super().__init__(SVDConditionedUNet(unet, cfg.cond), SVD_VPRED)
+        c = cfg.cond
+        super().__init__(SVDConditionedUNet(unet, c), Preconditioning("v", c.sigma_data, c.p_mean, c.p_std))
         if unet_config_of(unet) != cfg.unet:
             raise ValueError(f"UNet does not match cfg.unet ({'; '.join(config_diff(cfg.unet, unet_config_of(unet)))})")
         self.cfg = cfg
         self.vae = vae.eval().requires_grad_(False) if vae is not None else None
+
+    def forward(self, x: Tensor, sigma: Tensor | float, cond: Any = None) -> Tensor:
+        """D(x; σ, c); with `cond.residual`, z_0 + D'(x − z_0) — the same EDM denoiser on the shifted clip."""
+        if not self.cfg.cond.residual:
+            return super().forward(x, sigma, cond)
+        check_cond(cond, x)
+        z0 = cond["first_latent"][:, None].to(x.dtype)  # (B, 1, C, h, w), broadcast over frames
+        return z0 + super().forward(x - z0, sigma, cond)
 
     @property
     def unet(self) -> UNetSpatioTemporalConditionModel:

@@ -52,7 +52,8 @@ class PostTrainConfig:
 
     grpo: GRPOConfig = field(default_factory=GRPOConfig)
     fit: FitConfig = field(default_factory=FitConfig)
-    # "toy" (built-in conv denoiser), "tiny_vpm" (a fresh tiny SVD VPM), or a diffusers-layout VPM folder.
+    # "toy" (built-in conv denoiser), "tiny_vpm" (a fresh tiny SVD VPM), "shipped" (the packaged base VPM),
+    # or a diffusers-layout VPM folder.
     policy: str = "toy"
     # Latent cache folder of training windows (vampo.data.latents); None = synthetic latents (toy sizes).
     latents: str | None = None
@@ -91,7 +92,12 @@ def build_policy(cfg: PostTrainConfig) -> nn.Module:
         with torch.random.fork_rng():
             torch.manual_seed(cfg.grpo.seed)
             return VideoPredictionModel.from_config(vpm_preset("tiny"), with_vae=False)
-    path = Path(cfg.policy)
+    if cfg.policy == "shipped":
+        from vampo.models.assets import shipped_policy_dir
+
+        path = shipped_policy_dir() / "vpm"
+    else:
+        path = Path(cfg.policy)
     if not path.is_dir():
         raise FileNotFoundError(f"post-train config key 'policy': VPM checkpoint folder not found: {path}")
     return VideoPredictionModel.from_pretrained(path, with_vae=cfg.grpo.reward == "pixel")
@@ -138,7 +144,7 @@ def build_datasets(cfg: PostTrainConfig) -> tuple[Any, Any]:
 
 def pretrain_toy(policy: nn.Module, dataset: Any, cfg: ToyConfig, seed: int, device: torch.device) -> float:
     """SFT warm start with the EDM denoising loss (DESIGN.md §1 stage 1) → the last loss; deterministic in seed."""
-    from vampo.diffusion import SVD_VPRED, denoising_loss
+    from vampo.diffusion import denoising_loss
 
     if cfg.pretrain_steps <= 0:
         return float("nan")
@@ -148,7 +154,7 @@ def pretrain_toy(policy: nn.Module, dataset: Any, cfg: ToyConfig, seed: int, dev
     for _ in range(cfg.pretrain_steps):
         idx = torch.randint(len(dataset), (cfg.pretrain_batch,), generator=g).tolist()
         batch = collate([dataset[i] for i in idx], vpm_cond, device)
-        loss = denoising_loss(policy, batch.latents, batch.cond, SVD_VPRED, generator=g)
+        loss = denoising_loss(policy, batch.latents, batch.cond, policy.pre, generator=g)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from vampo.diffusion import SVD_VPRED, denoising_loss, hybrid_sample, karras_sigmas
+from vampo.diffusion import denoising_loss, hybrid_sample, karras_sigmas
 from vampo.models.presets import vpm_preset
 from vampo.models.text import build_text_encoder
 from vampo.models.training import LoopConfig, pick_device, sample_indices, train_loop
@@ -165,7 +165,7 @@ def pretrain_vpm(cfg: PretrainVPMConfig, out: str | Path, resume: bool = False, 
         batch = _batch(dataset, sample_indices(train_n, cfg.loop.batch_size, g))
         x0 = batch["latents"].to(device)
         cond = drop_text(cond_from_batch(batch, device, text_encoder), cfg.text_dropout, g)
-        return denoising_loss(vpm, x0, cond, SVD_VPRED, generator=g), {}, x0.shape[0]
+        return denoising_loss(vpm, x0, cond, vpm.pre, generator=g), {}, x0.shape[0]
 
     def evaluate(i: int) -> dict[str, Any]:
         with torch.no_grad():

@@ -1,0 +1,24 @@
+init: tiny
+vae: /tmp/real/vae/vae
+latents: /tmp/real/cache
+clip_path: null
+text_dropout: 0.05
+heldout_latents: /tmp/real/cache_val
+heldout: 32
+eval_every: 0
+eval_steps: 0
+gradient_checkpointing: false
+loop:
+  steps: 400
+  batch_size: 8
+  lr: 0.0005
+  weight_decay: 0.0
+  warmup_steps: 50
+  grad_clip: 1.0
+  log_every: 25
+  checkpoint_every: 100
+  seed: 0
+  device: auto
+  tensorboard: true
+  mixed_precision: 'no'
+  threads: 2

@@ -1,0 +1,21 @@
+vpm: /tmp/r2/vpm/vpm
+policy: tiny
+latents: /tmp/real/cache
+heldout_latents: /tmp/real/cache_val
+heldout: 32
+clip_path: null
+save_vpm: true
+loop:
+  steps: 300
+  batch_size: 16
+  lr: 0.0003
+  weight_decay: 0.01
+  warmup_steps: 20
+  grad_clip: 1.0
+  log_every: 25
+  checkpoint_every: 100
+  seed: 0
+  device: auto
+  tensorboard: true
+  mixed_precision: 'no'
+  threads: 1
