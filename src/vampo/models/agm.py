@@ -86,9 +86,17 @@ class ActionGenerationModel(EDMDenoiser):
         """L_action = E λ(σ)·||D(a + σε, σ, c) − a||², ln σ ~ N(−1.2, 1.2²) (EDM)."""
         return denoising_loss(self, actions, cond, self.pre, generator)
 
-    @torch.no_grad()
-    def sample(self, cond: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
-        """(B, K, action_dim) actions in [−1, 1] by `num_steps` deterministic Euler (DDIM) steps."""
+    def sample(
+        self, cond: dict[str, Tensor], generator: torch.Generator | None = None, differentiable: bool = False
+    ) -> Tensor:
+        """(B, K, action_dim) actions in [−1, 1] by `num_steps` deterministic Euler (DDIM) steps.
+
+        `differentiable=True` keeps the graph (for ∂a/∂v in the effective-rank analysis); else no grad.
+        """
+        with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
+            return self._sample(cond, generator)
+
+    def _sample(self, cond: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
         b = cond["tokens"].shape[0]
         device = cond["tokens"].device
         sigmas = self.sigmas(device)
