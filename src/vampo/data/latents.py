@@ -188,3 +188,15 @@ def encode_windows(
         meta["keys"] = sorted(f.keys()) + list(STRING_KEYS)
     meta_path.write_text(json.dumps(meta, indent=2))
     return out
+
+
+def split_heldout(dataset: Any, heldout_latents: str | None, heldout: int) -> tuple[int, Any, list[int]]:
+    """(train_n, eval_ds, held): a separate held-out cache (its first `heldout` windows; all when 0), or the
+    last `heldout` windows of `dataset` kept out of training."""
+    n = len(dataset)
+    if heldout_latents:
+        eval_ds = LatentDataset(heldout_latents)
+        return n, eval_ds, list(range(min(heldout, len(eval_ds)) if heldout else len(eval_ds)))
+    if heldout >= n:
+        raise ValueError(f"heldout={heldout} leaves no training windows out of {n}")
+    return n - heldout, dataset, list(range(n - heldout, n))

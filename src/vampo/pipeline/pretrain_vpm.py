@@ -141,17 +141,9 @@ def pretrain_vpm(cfg: PretrainVPMConfig, out: str | Path, resume: bool = False, 
         if not cfg.latents:
             raise ValueError("pretrain-vpm config key 'latents' is empty: give the latent cache folder")
         dataset = LatentDataset(cfg.latents)
-    n = len(dataset)
-    if cfg.heldout_latents:
-        from vampo.data.latents import LatentDataset
+    from vampo.data.latents import split_heldout
 
-        train_n, eval_ds = n, LatentDataset(cfg.heldout_latents)
-        held = list(range(min(cfg.heldout, len(eval_ds)) if cfg.heldout else len(eval_ds)))
-    else:
-        if cfg.heldout >= n:
-            raise ValueError(f"heldout={cfg.heldout} leaves no training windows out of {n}")
-        train_n, eval_ds = n - cfg.heldout, dataset
-        held = list(range(train_n, n))
+    train_n, eval_ds, held = split_heldout(dataset, cfg.heldout_latents, cfg.heldout)
     vpm = build_vpm(cfg.init, cfg.vae, cfg.loop.seed).to(device)
     params = [p for p in vpm.unet.parameters() if p.requires_grad]
     if cfg.gradient_checkpointing:

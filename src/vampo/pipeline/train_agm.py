@@ -84,17 +84,9 @@ def train_agm(cfg: TrainAGMConfig, out: str | Path, resume: bool = False, datase
         dataset = LatentDataset(cfg.latents)
     if not cfg.vpm:
         raise ValueError("train-agm config key 'vpm' is empty: give a VPM checkpoint folder")
-    n = len(dataset)
-    if cfg.heldout_latents:
-        from vampo.data.latents import LatentDataset
+    from vampo.data.latents import split_heldout
 
-        train_n, eval_ds = n, LatentDataset(cfg.heldout_latents)
-        held = list(range(min(cfg.heldout, len(eval_ds)) if cfg.heldout else len(eval_ds)))
-    else:
-        if cfg.heldout >= n:
-            raise ValueError(f"heldout={cfg.heldout} leaves no training windows out of {n}")
-        train_n, eval_ds = n - cfg.heldout, dataset
-        held = list(range(train_n, n))
+    train_n, eval_ds, held = split_heldout(dataset, cfg.heldout_latents, cfg.heldout)
     vpm = VideoPredictionModel.from_pretrained(cfg.vpm).to(device).requires_grad_(False)
     with torch.random.fork_rng():
         torch.manual_seed(cfg.loop.seed)
