@@ -11,15 +11,6 @@ from vampo.data.latents import LatentDataset, collate_latents, encode_windows, s
 from vampo.models.synthetic import SyntheticWindows
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: 2 threads on a shared 2-core machine oversubscribe badly."""
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 def _pool(frames: torch.Tensor) -> torch.Tensor:
     """A stand-in 'VAE': uint8 (N, F, H, W, 3) → (N, F, 3, H/4, W/4) floats."""
     x = frames.permute(0, 1, 4, 2, 3).float() / 255

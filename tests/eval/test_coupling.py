@@ -10,12 +10,8 @@ from vampo.models.presets import TINY_POLICY, TINY_VPM
 
 @pytest.fixture(scope="module")
 def policy():
-    torch.manual_seed(0)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     # the shipped (trained) policy: an untrained AGM saturates at the ±1 clamp, where J = 0
-    yield load_shipped_policy()
-    torch.set_num_threads(threads)
+    return load_shipped_policy()
 
 
 def test_projected_jacobian_matches_finite_differences(policy):

@@ -33,12 +33,3 @@ def make_cond():
         }
 
     return make
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread in these tests: 2 threads on a shared 2-core machine oversubscribe badly (×50 slower)."""
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)

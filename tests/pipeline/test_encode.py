@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import pytest
 import torch
 
 from vampo.data.latents import LatentDataset
@@ -10,15 +9,6 @@ from vampo.models.presets import TINY_VPM, VAEConfig
 from vampo.models.synthetic import SyntheticWindows
 from vampo.models.vae import build_vae, encode_video, frames_to_tensor
 from vampo.pipeline.encode import EncodeConfig, encode
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: 2 threads on a shared 2-core machine oversubscribe badly."""
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
 
 
 def test_encode_writes_scaled_latents(tmp_path):

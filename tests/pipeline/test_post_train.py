@@ -15,15 +15,6 @@ from vampo.runlog import read_metrics
 FAST = ["toy.pretrain_steps=10", "fit.progress=false", "eval_size=4"]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """The toy model is fastest on one thread, and immune to OpenMP stalls when the 2 cores are shared."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _run(out: Path, *extra: str) -> int:
     return main(["post-train", "--preset", "smoke", "--out", str(out), *FAST, *extra])
 

@@ -18,15 +18,6 @@ from vampo.pipeline.pretrain_vpm import PretrainVPMConfig, drop_text, pretrain_v
 from vampo.runlog import read_metrics
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: 2 threads on a shared 2-core machine oversubscribe badly."""
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
     path = tmp_path_factory.mktemp("cache")

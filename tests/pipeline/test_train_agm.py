@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import pytest
 import torch
 from safetensors.torch import load_file
 
@@ -14,15 +13,6 @@ from vampo.models.training import LoopConfig
 from vampo.models.vae import encode_video, frames_to_tensor
 from vampo.pipeline.train_agm import TrainAGMConfig, train_agm
 from vampo.runlog import read_metrics
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: 2 threads on a shared 2-core machine oversubscribe badly."""
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
 
 
 def test_train_agm_and_resume(tmp_path):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import pytest
 import torch
 
 from vampo.models.presets import TINY_VPM
@@ -10,15 +9,6 @@ from vampo.models.synthetic import SyntheticWindows
 from vampo.models.training import LoopConfig
 from vampo.models.vae import encode, frames_to_tensor, load_vae
 from vampo.pipeline.train_vae import TrainVAEConfig, train_vae
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: 2 threads on a shared 2-core machine oversubscribe badly."""
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
 
 
 def test_train_vae_sets_unit_variance_scaling(tmp_path):

@@ -1,20 +1,10 @@
 """Fixtures for the RL tests: the toy conv video denoiser, synthetic latents and a batch of 3 conditions."""
 
 import pytest
-import torch
 from rl_fixtures import SIZE
 
 from vampo.rl.toy import SyntheticLatents, toy_policy, vpm_cond
 from vampo.rl.trainer import collate
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models: one thread is fastest, and immune to OpenMP stalls when the 2 cores are shared."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture

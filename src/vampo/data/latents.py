@@ -190,6 +190,13 @@ def encode_windows(
     return out
 
 
+def open_latents(path: str | None, stage: str) -> LatentDataset:
+    """The latent cache a stage trains on; the error names the stage's empty `latents` key."""
+    if not path:
+        raise ValueError(f"{stage} config key 'latents' is empty: give the latent cache folder")
+    return LatentDataset(path)
+
+
 def split_heldout(dataset: Any, heldout_latents: str | None, heldout: int) -> tuple[int, Any, list[int]]:
     """(train_n, eval_ds, held): a separate held-out cache (its first `heldout` windows; all when 0), or the
     last `heldout` windows of `dataset` kept out of training."""

@@ -135,14 +135,9 @@ def pretrain_vpm(cfg: PretrainVPMConfig, out: str | Path, resume: bool = False, 
     """Run the stage; returns the final metrics (incl. held-out L1 vs copy-first-frame when heldout > 0)."""
     out = Path(out)
     device = pick_device(cfg.loop.device)
-    if dataset is None:
-        from vampo.data.latents import LatentDataset
+    from vampo.data.latents import open_latents, split_heldout
 
-        if not cfg.latents:
-            raise ValueError("pretrain-vpm config key 'latents' is empty: give the latent cache folder")
-        dataset = LatentDataset(cfg.latents)
-    from vampo.data.latents import split_heldout
-
+    dataset = dataset if dataset is not None else open_latents(cfg.latents, "pretrain-vpm")
     train_n, eval_ds, held = split_heldout(dataset, cfg.heldout_latents, cfg.heldout)
     vpm = build_vpm(cfg.init, cfg.vae, cfg.loop.seed).to(device)
     params = [p for p in vpm.unet.parameters() if p.requires_grad]

@@ -76,16 +76,11 @@ def train_agm(cfg: TrainAGMConfig, out: str | Path, resume: bool = False, datase
     """Run the stage; returns the final metrics (incl. held-out action MSE of 10-step samples)."""
     out = Path(out)
     device = pick_device(cfg.loop.device)
-    if dataset is None:
-        from vampo.data.latents import LatentDataset
+    from vampo.data.latents import open_latents, split_heldout
 
-        if not cfg.latents:
-            raise ValueError("train-agm config key 'latents' is empty: give the latent cache folder")
-        dataset = LatentDataset(cfg.latents)
+    dataset = dataset if dataset is not None else open_latents(cfg.latents, "train-agm")
     if not cfg.vpm:
         raise ValueError("train-agm config key 'vpm' is empty: give a VPM checkpoint folder")
-    from vampo.data.latents import split_heldout
-
     train_n, eval_ds, held = split_heldout(dataset, cfg.heldout_latents, cfg.heldout)
     vpm = VideoPredictionModel.from_pretrained(cfg.vpm).to(device).requires_grad_(False)
     with torch.random.fork_rng():
