@@ -14,8 +14,10 @@ from collections.abc import Sequence
 from vampo import __version__
 from vampo.data import cli as data_cli
 from vampo.diffusion import cli as diffusion_cli
+from vampo.eval import analyze_cli
 from vampo.eval import cli as eval_cli
 from vampo.models import cli as models_cli
+from vampo.pipeline import cli as pipeline_cli
 from vampo.rl import cli as rl_cli
 
 # Each entry adds its subcommands to the parser; order is the order of `vampo --help`.
@@ -25,6 +27,8 @@ REGISTRARS = [
     models_cli.register,
     rl_cli.register,
     eval_cli.register,
+    analyze_cli.register,
+    pipeline_cli.register,
 ]
 
 

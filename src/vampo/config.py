@@ -155,6 +155,11 @@ def load_config(
     return cfg
 
 
+def apply_overrides(cfg: T, overrides: list[str] | tuple[str, ...], source: str) -> T:
+    """`cfg` with `key=value` overrides applied (checked like the command line's); `source` names them in errors."""
+    return _from_dict(type(cfg), parse_overrides(overrides), source, base=cfg) if overrides else cfg
+
+
 def config_to_dict(cfg: Any) -> dict[str, Any]:
     """A plain, YAML-safe dict of a dataclass config (tuples become lists)."""
 

@@ -43,3 +43,45 @@ def test_train_agm_and_resume(tmp_path):
     wb = load_file(str(tmp_path / "b" / "checkpoint" / "weights.safetensors"))
     assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
     assert not any(k.startswith("vpm") for k in wa)
+
+
+def test_feature_cache_matches_the_vpm_and_init_copies_the_heads(tmp_path):
+    from vampo.data.latents import LatentDataset
+    from vampo.pipeline.train_agm import _inputs, extract_features
+
+    torch.manual_seed(0)
+    vpm = VideoPredictionModel.from_config(TINY_VPM).eval()
+    vpm.save_pretrained(tmp_path / "vpm")
+
+    @torch.no_grad()
+    def enc(frames):
+        return encode_video(vpm.vae, frames_to_tensor(frames, 64))
+
+    encode_windows(SyntheticWindows(n=6, num_frames=2, size=64), enc, tmp_path / "c", shard_size=8)
+    ds = LatentDataset(tmp_path / "c")
+    policy = VideoActionPolicy(vpm, TINY_POLICY)
+    cache = extract_features(policy, ds, 5, batch_size=3, seed=7, progress=False)
+    assert cache.tokens.shape[0] == cache.goal.shape[0] == cache.actions.shape[0] == 5
+    assert cache.tokens.dtype == torch.float16
+    # Batch 2 of the cache (windows 3, 4) is the VPM's first step with generator seed (7, start index 3).
+    first, tokens, goal, actions = _inputs(policy, [ds[3], ds[4]], torch.device("cpu"))
+    want = policy.features(first, tokens, torch.Generator().manual_seed(7 * 1_000_003 + 3))
+    torch.testing.assert_close(cache.tokens[3:].float(), want, rtol=1e-2, atol=1e-3)
+    torch.testing.assert_close(cache.actions[3:], actions)
+
+    loop = dict(batch_size=2, log_every=1, checkpoint_every=1, device="cpu", tensorboard=False, threads=1)
+    base = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2,
+                          loop=LoopConfig(steps=2, **loop))  # fmt: skip
+    train_agm(base, tmp_path / "a", progress=False)
+    # lr 0: the run's heads are exactly those of the policy it was started from.
+    again = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, max_windows=3,
+                           init=str(tmp_path / "a" / "policy"), loop=LoopConfig(steps=1, lr=0.0, **loop))  # fmt: skip
+    train_agm(again, tmp_path / "b", progress=False)
+    pa = VideoActionPolicy.from_pretrained(tmp_path / "a" / "policy")
+    pb = VideoActionPolicy.from_pretrained(tmp_path / "b" / "policy")
+    sa, sb = pa.agm.state_dict(), pb.agm.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    # Without the cache the VPM runs every step; the stage still trains.
+    nocache = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, feature_cache=False,
+                             loop=LoopConfig(steps=1, **loop))  # fmt: skip
+    assert "loss" in train_agm(nocache, tmp_path / "n", progress=False)

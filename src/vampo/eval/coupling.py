@@ -8,6 +8,7 @@ function and J its Jacobian. v is large (F·N·C), so J is taken along p random 
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
@@ -24,11 +25,15 @@ def policy_jacobians(
     goal: Tensor,
     projection_dim: int | None = 64,
     seed: int = 0,
+    progress: Callable[[Iterable[int]], Iterable[int]] | None = None,
 ) -> list[Tensor]:
-    """One Jacobian per state b of the batch: (K·7, p) (or (K·7, d_v) without projection)."""
+    """One Jacobian per state b of the batch: (K·7, p) (or (K·7, d_v) without projection).
+
+    `progress` wraps the loop over states (e.g. a tqdm bar); it does not change the result.
+    """
     b = first_latents[0].shape[0]
     out = []
-    for i in range(b):
+    for i in progress(range(b)) if progress is not None else range(b):
         feats = policy.features([z[i : i + 1] for z in first_latents], text_tokens[i : i + 1],
                                 torch.Generator().manual_seed(seed + i)).float()  # (1, F, N, C)  # fmt: skip
 

@@ -100,7 +100,9 @@ def build_policy(cfg: PostTrainConfig) -> nn.Module:
         path = Path(cfg.policy)
     if not path.is_dir():
         raise FileNotFoundError(f"post-train config key 'policy': VPM checkpoint folder not found: {path}")
-    return VideoPredictionModel.from_pretrained(path, with_vae=cfg.grpo.reward == "pixel")
+    # The VAE (when the folder has one) travels with the post-trained checkpoint, so that `policy/` is a
+    # complete VPM folder that `vampo evaluate vpm=` and `vampo train-agm vpm=` take as is.
+    return VideoPredictionModel.from_pretrained(path, with_vae=cfg.grpo.reward == "pixel" or (path / "vae").is_dir())
 
 
 def _open_latent_cache(path: str) -> Any:

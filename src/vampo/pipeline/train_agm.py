@@ -3,7 +3,8 @@
     L_action = E_{σ,ε} λ(σ)·||D_φ(a + σε, σ, c_a) − a||²,  ln σ ~ N(−1.2, 1.2²), σ_data = 0.5  (EDM)
 
 c_a = (Video Former(first-step features of both cameras), goal = lang_emb). Features come from ONE VPM
-forward at σ_0 = 700 from a fresh x_T per window and step (as VPP trains), computed under no_grad.
+forward at σ_0 = 700 under no_grad: by default extracted once per window before training (`feature_cache`,
+one seeded x_T per window; 5× faster at tiny scale), or from a fresh x_T per window and step as VPP trains.
 Writes OUT/config.yaml, metrics.jsonl, tb/, checkpoint/ (resumable) and OUT/policy/ (VideoActionPolicy).
 """
 
@@ -14,8 +15,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 from torch.utils.data import Dataset
+from tqdm.auto import tqdm
 
 from vampo.models.policy import VideoActionPolicy
 from vampo.models.presets import policy_preset
@@ -46,6 +48,15 @@ class TrainAGMConfig:
     clip_path: str | None = None
     # Copy the VPM into OUT/policy/vpm (a self-contained policy folder; turn off at SVD scale).
     save_vpm: bool = True
+    # Extract first-step features once per training window (one seeded x_T each) instead of rerunning the
+    # frozen VPM every step: at tiny scale the VPM forward is 5× the cost of the Video Former + AGM step. The
+    # cache is N·F·tokens·C fp16 in RAM (1.4 GB for 1746 tiny windows): turn it off at SVD scale.
+    feature_cache: bool = True
+    # Train on the first N windows of `latents` only (0 = all); the demo's AGM retrain uses a subset.
+    max_windows: int = 0
+    # A policy folder, or "shipped", whose Video Former + AGM weights start training (the demo retrains the
+    # base AGM on post-trained features this way); None = a fresh init of preset `policy`.
+    init: str | None = None
     loop: LoopConfig = field(default_factory=lambda: LoopConfig(lr=1e-4, batch_size=16))
 
 
@@ -72,7 +83,58 @@ def _inputs(policy: VideoActionPolicy, batch: dict, device: torch.device):
     return first, tokens, goal, b["actions"].to(device).float()
 
 
-def train_agm(cfg: TrainAGMConfig, out: str | Path, resume: bool = False, dataset: Dataset | None = None):
+@dataclass
+class FeatureCache:
+    """First-step features of a set of windows, with what the AGM loss needs beside them."""
+
+    tokens: Tensor  # (N, F, n_cams·h·w, C_feat) fp16 — the Video Former's input
+    goal: Tensor  # (N, D_goal)
+    actions: Tensor  # (N, K, 7)
+
+
+@torch.no_grad()
+def extract_features(
+    policy: VideoActionPolicy, dataset: Dataset, n: int, batch_size: int, seed: int, progress: bool = True
+) -> FeatureCache:
+    """Features of windows 0..n−1, batch i drawn with generator seed (seed, i): the same cache on every run."""
+    device = policy._device()
+    toks, goals, acts = [], [], []
+    starts = range(0, n, batch_size)
+    for i in tqdm(starts, desc="first-step features", disable=not progress, dynamic_ncols=True):
+        first, tokens, goal, actions = _inputs(policy, [dataset[j] for j in range(i, min(n, i + batch_size))], device)
+        g = torch.Generator(device=device).manual_seed(seed * 1_000_003 + i)
+        toks.append(policy.features(first, tokens, g).to("cpu", torch.float16))  # (b, F, T, C)
+        goals.append(goal.float().cpu())
+        acts.append(actions.cpu())
+    return FeatureCache(torch.cat(toks), torch.cat(goals), torch.cat(acts))
+
+
+def build_policy(cfg: TrainAGMConfig, vpm: VideoPredictionModel, device: torch.device) -> VideoActionPolicy:
+    """The policy to train: preset `cfg.policy`, fresh (seeded) or with the heads of `cfg.init`."""
+    with torch.random.fork_rng():
+        torch.manual_seed(cfg.loop.seed)
+        c = vpm.cfg.cond
+        text = build_text_encoder(c.text_encoder, c.text_dim, c.text_tokens, cfg.clip_path)
+        policy = VideoActionPolicy(vpm, policy_preset(cfg.policy), text).to(device)
+    if cfg.init is not None:
+        from vampo.models.assets import shipped_policy_dir
+
+        src = shipped_policy_dir() if cfg.init == "shipped" else Path(cfg.init)
+        if not src.is_dir():
+            raise FileNotFoundError(f"train-agm config key 'init': policy folder not found: {src}")
+        start = VideoActionPolicy.from_pretrained(src, expected=policy.cfg, vpm=vpm)
+        policy.video_former.load_state_dict(start.video_former.state_dict())
+        policy.agm.load_state_dict(start.agm.state_dict())
+    return policy
+
+
+def train_agm(
+    cfg: TrainAGMConfig,
+    out: str | Path,
+    resume: bool = False,
+    dataset: Dataset | None = None,
+    progress: bool = True,
+):
     """Run the stage; returns the final metrics (incl. held-out action MSE of 10-step samples)."""
     out = Path(out)
     device = pick_device(cfg.loop.device)
@@ -82,18 +144,31 @@ def train_agm(cfg: TrainAGMConfig, out: str | Path, resume: bool = False, datase
     if not cfg.vpm:
         raise ValueError("train-agm config key 'vpm' is empty: give a VPM checkpoint folder")
     train_n, eval_ds, held = split_heldout(dataset, cfg.heldout_latents, cfg.heldout)
+    if cfg.max_windows < 0:
+        raise ValueError(f"train-agm config key 'max_windows' must be >= 0, got {cfg.max_windows}")
+    if cfg.max_windows:
+        train_n = min(train_n, cfg.max_windows)
     vpm = VideoPredictionModel.from_pretrained(cfg.vpm).to(device).requires_grad_(False)
-    with torch.random.fork_rng():
-        torch.manual_seed(cfg.loop.seed)
-        c = vpm.cfg.cond
-        text = build_text_encoder(c.text_encoder, c.text_dim, c.text_tokens, cfg.clip_path)
-        policy = VideoActionPolicy(vpm, policy_preset(cfg.policy), text).to(device)
+    policy = build_policy(cfg, vpm, device)
     heads = _Heads(policy)
+    cache = None
+    if cfg.feature_cache:
+        threads = torch.get_num_threads()
+        if cfg.loop.threads:
+            torch.set_num_threads(cfg.loop.threads)
+        try:
+            cache = extract_features(policy, dataset, train_n, cfg.loop.batch_size, cfg.loop.seed, progress)
+        finally:
+            torch.set_num_threads(threads)
 
     def step(i: int, g: torch.Generator):
-        first, tokens, goal, actions = _inputs(
-            policy, [dataset[j] for j in sample_indices(train_n, cfg.loop.batch_size, g)], device
-        )
+        idx = sample_indices(train_n, cfg.loop.batch_size, g)
+        if cache is not None:
+            j = torch.tensor(idx)
+            feats = cache.tokens[j].to(device).float()  # (b, F, T, C)
+            goal, actions = cache.goal[j].to(device), cache.actions[j].to(device)
+            return policy.agm.loss(actions, policy.agm_cond(feats, goal), g), {}, actions.shape[0]
+        first, tokens, goal, actions = _inputs(policy, [dataset[j] for j in idx], device)
         return policy.loss(first, tokens, goal, actions, g), {}, actions.shape[0]
 
     @torch.no_grad()

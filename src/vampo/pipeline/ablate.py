@@ -1,0 +1,154 @@
+"""`vampo ablate`: the paper's ablations (Tables S3–S6) at our scale, as one table.
+
+Each variant is the demo's post-training with a few config keys changed (post-training steps, GRPO vs DDPO,
+1-step vs 5-step SDE, latent vs pixel reward). Every row gets the same evaluation: held-out latent L1/cos from
+the same x_T as the base VPM (with a paired interval of the change), and closed-loop chains of the post-trained
+VPM with the base AGM (the paper's `post_vpm` setting; retraining the AGM per row would multiply the cost).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from vampo.pipeline.demo import DemoConfig
+
+log = logging.getLogger(__name__)
+
+STAGE = "ablate"
+
+
+def _default_variants() -> dict[str, list[str]]:
+    return {
+        "grpo_1step_latent": [],  # the paper's setting
+        "fewer_steps": ["fit.steps=10"],
+        "ddpo": ["grpo.algo=ddpo"],
+        "sde_5step": ["grpo.stochastic_steps=5"],
+        "pixel_reward": ["grpo.reward=pixel"],
+    }
+
+
+@dataclass
+class AblateConfig:
+    """`vampo ablate`: the demo's data/base/evaluation settings and the post-training variants to compare."""
+
+    # The demo preset whose data, base policy, post-training defaults and evaluation every row shares
+    # (its resolved config is written to OUT/demo_config.yaml), and overrides of it.
+    demo: str = "full"
+    demo_overrides: list[str] = field(default_factory=list)
+    # Row name → `key=value` overrides of `demo.post_train` (e.g. grpo.algo=ddpo); [] is the paper's setting.
+    variants: dict[str, list[str]] = field(default_factory=_default_variants)
+    # Also evaluate the base policy as the first row (the reference every change is measured against).
+    include_base: bool = True
+
+
+def ablate(cfg: AblateConfig, out: str | Path) -> dict[str, Any]:
+    """Run (or resume) every variant into `out`; writes ablation.json and ablation.md, returns the former."""
+    from vampo.config import apply_overrides, load_config, save_config
+    from vampo.data.latents import LatentDataset
+    from vampo.data.text import SentenceEncoder
+    from vampo.eval.protocol import paired_bootstrap_diff
+    from vampo.models.policy import VideoActionPolicy
+    from vampo.models.vpm import VideoPredictionModel
+    from vampo.pipeline.demo import (
+        _base_dir,
+        _data,
+        _encode,
+        _evaluate,
+        _paired_chains,
+        _post_train,
+        heldout_predictions,
+        latent_metrics,
+    )
+    from vampo.runlog import RunLog
+
+    out = Path(out)
+    d = load_config(DemoConfig, cfg.demo, cfg.demo_overrides, stage="demo")
+    save_config(d, out / "demo_config.yaml")
+    if not cfg.variants:
+        raise ValueError("ablate config key 'variants' is empty: give at least one name → overrides entry")
+    torch.set_num_threads(d.cpu_threads)
+    runlog = RunLog(out, cfg)
+    t0 = time.time()
+    # Checked before any work starts.
+    post_cfgs = {name: apply_overrides(d.post_train, ov, f"ablate config key 'variants.{name}'")
+                 for name, ov in cfg.variants.items()}  # fmt: skip
+    base_dir = _base_dir(d.base)
+    data = _data(d, out)
+    cache = _encode(d, data, base_dir / "vpm", out)
+    vpm_dirs = {}
+    for i, (name, pt) in enumerate(post_cfgs.items()):
+        t = time.time()
+        vpm_dirs[name] = _post_train(replace(d, post_train=pt), base_dir / "vpm", cache, out / "variants" / name)
+        runlog.log(i + 1, stage=f"post_train_{name}", wall_s=round(time.time() - t, 1))
+
+    base = VideoActionPolicy.from_pretrained(base_dir).eval()
+    vpms = {"base": base.vpm, **{n: VideoPredictionModel.from_pretrained(p).eval() for n, p in vpm_dirs.items()}}
+    preds, x0 = heldout_predictions(vpms, LatentDataset(cache[1]), d.heldout, d.latent_steps, d.seed)
+    lat = latent_metrics(preds, x0)
+
+    encoder = SentenceEncoder()
+    names = (["base"] if cfg.include_base else []) + list(cfg.variants)
+    results = {}
+    for name in names:
+        policy = base if name == "base" else VideoActionPolicy.from_pretrained(base_dir, vpm=vpms[name]).eval()
+        results[name] = _evaluate(d, name, policy, encoder, out)
+    ref = results.get("base")
+    rows = []
+    for name in names:
+        r = results[name]
+        row: dict[str, Any] = {
+            "name": name,
+            "overrides": cfg.variants.get(name, []),
+            "latent_l1": lat[name]["l1"],
+            "latent_cos": lat[name]["cos"],
+            "success_in_a_row": r["success_in_a_row"],
+            "avg_len": r["avg_len"],
+            "avg_len_ci95": r["avg_len_ci95"],
+        }
+        if name != "base":
+            row["latent_l1_change"] = paired_bootstrap_diff(lat["base"]["l1_per_sample"], lat[name]["l1_per_sample"])
+            summary = json.loads((out / "variants" / name / "post_train" / "summary.json").read_text())
+            row["iterations"] = summary.get("iterations")
+            if ref is not None:
+                row["avg_len_change"] = _paired_chains(ref, r)
+        rows.append(row)
+    table = {"rows": rows, "copy_first_frame_l1": lat["copy_first_frame"]["l1"], "heldout_windows": int(x0.shape[0]),
+             "num_chains": d.evaluate.num_chains, "wall_s": round(time.time() - t0, 1)}  # fmt: skip
+    (out / "ablation.json").write_text(json.dumps(table, indent=1) + "\n")
+    write_ablation_md(table, out / "ablation.md")
+    runlog.log(len(post_cfgs) + 1, stage="report", total_wall_s=table["wall_s"])
+    runlog.close()
+    return table
+
+
+def write_ablation_md(table: dict[str, Any], path: Path) -> Path:
+    """The ablation table: one row per variant, the base first."""
+    lines = [
+        "# VAMPO ablations (post-trained VPM + base AGM)",
+        "",
+        f"Held-out latent metrics over {table['heldout_windows']} windows (same x_T for every row; copy-first-frame "
+        f"L1 {table['copy_first_frame_l1']:.4f}); closed loop over {table['num_chains']} chains.",
+        "",
+        "| variant | overrides | iterations | latent L1 ↓ | Δ L1 (95 % CI) | latent cos ↑ | Avg Len "
+        "| Δ Avg Len (95 % CI) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in table["rows"]:
+        dl = r.get("latent_l1_change")
+        da = r.get("avg_len_change")
+        dls = f"{dl['mean_diff']:+.4f} [{dl['ci95_low']:+.4f}, {dl['ci95_high']:+.4f}]" if dl else "—"
+        das = f"{da['mean_diff']:+.3f} [{da['ci95_low']:+.3f}, {da['ci95_high']:+.3f}]" if da else "—"
+        ov = ", ".join(f"`{o}`" for o in r["overrides"]) or "—"
+        lines.append(
+            f"| `{r['name']}` | {ov} | {r.get('iterations', '—')} | {r['latent_l1']:.4f} | {dls} | "
+            f"{r['latent_cos']:.4f} | {r['avg_len']:.3f} | {das} |"
+        )
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,480 @@
+"""`vampo demo`: the whole method of DESIGN.md §1 on the built-in benchmark, ending in the paper's Table 1 rows.
+
+    data (scripted experts) → latent cache → base policy (shipped) → GRPO post-training of the VPM
+      → AGM retrained on the post-trained VPM's first-step features → evaluate three variants → report
+
+Rows (DESIGN.md §8): `base`; `post_vpm` (post-trained VPM + the original AGM); `post_vpm_post_agm` (post-trained
+VPM + the retrained AGM). Every row is evaluated on the same chains with the same policy noise, and the two
+VPMs are compared on the same held-out windows from the same x_T. The run folder holds one sub-folder per
+stage; a re-run with the same --out skips finished stages and resumes interrupted ones.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from vampo.data.generate import GenerateConfig
+from vampo.pipeline.analyze import AnalyzeERConfig
+from vampo.pipeline.encode import EncodeConfig
+from vampo.pipeline.evaluate import EvaluateConfig
+from vampo.pipeline.post_train import PostTrainConfig
+from vampo.pipeline.train_agm import TrainAGMConfig
+from vampo.runlog import RunLog
+
+log = logging.getLogger(__name__)
+
+STAGE = "demo"
+ROWS = ("base", "post_vpm", "post_vpm_post_agm")
+
+
+@dataclass
+class DemoConfig:
+    """`vampo demo`: the base policy, the data, and one config per stage (their presets' fields)."""
+
+    # The base video action policy: "shipped" (the packaged tiny policy) or a VideoActionPolicy folder.
+    base: str = "shipped"
+    # A CALVIN-layout root holding training/ and validation/; None = record both with the built-in experts.
+    data: str | None = None
+    # Demonstrations to post-train on (the shipped policy was trained on exactly these: 48 episodes, seed 0).
+    train_data: GenerateConfig = field(default_factory=lambda: GenerateConfig(episodes=48, seed=0))
+    # Held-out demonstrations for the latent metrics (another seed, same scenes A–C).
+    val_data: GenerateConfig = field(default_factory=lambda: GenerateConfig(split="validation", episodes=8, seed=1))
+    # Windows of the latent cache: the base VPM's clip (8 frames, 4 steps apart) and the AGM's chunk.
+    encode: EncodeConfig = field(default_factory=lambda: EncodeConfig(num_frames=8, frame_stride=4, every=8))
+    # Subsampling of the validation windows (its own `every`/`limit`; the rest as `encode`).
+    val_every: int = 8
+    val_limit: int = 0
+    # GRPO on the base VPM (policy/latents/heldout_latents are filled in by the demo).
+    post_train: PostTrainConfig = field(default_factory=PostTrainConfig)
+    # The AGM retrain on post-trained features (vpm/latents/init are filled in by the demo).
+    train_agm: TrainAGMConfig = field(default_factory=TrainAGMConfig)
+    # Closed-loop evaluation of every row (policy is filled in by the demo).
+    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+    # Effective rank of ∂a/∂v per row (policies are filled in by the demo); states=0 skips it.
+    er: AnalyzeERConfig = field(default_factory=AnalyzeERConfig)
+    # Held-out windows for latent L1/cos (the first N of the validation cache) and the ODE steps predicting them.
+    heldout: int = 32
+    latent_steps: int = 10
+    # Seed of the held-out x_T (both VPMs start from the same noise).
+    seed: int = 0
+    # Held-out clips decoded side by side (expert | base | post-trained) into videos/.
+    videos: int = 3
+    # torch CPU threads for the stages that do not set their own.
+    cpu_threads: int = 2
+
+
+# ---- stages ----------------------------------------------------------------------------------------------------
+
+
+def _data(cfg: DemoConfig, out: Path) -> Path:
+    if cfg.data is not None:
+        root = Path(cfg.data)
+        for split in ("training", "validation"):
+            if not (root / split / "ep_start_end_ids.npy").is_file():
+                raise FileNotFoundError(f"demo config key 'data': {root / split} is not a CALVIN-layout split")
+        return root
+    from vampo.data.generate import generate_split
+
+    root = out / "data"
+    for gen in (cfg.train_data, cfg.val_data):
+        if not (root / gen.split / "ep_start_end_ids.npy").is_file():
+            shutil.rmtree(root / gen.split, ignore_errors=True)  # a torn split from an interrupted run
+            generate_split(root, gen)
+    return root
+
+
+def _encode(cfg: DemoConfig, data: Path, vae: Path, out: Path) -> tuple[Path, Path]:
+    from vampo.pipeline.encode import encode
+
+    train = encode(replace(cfg.encode, data=str(data / "training"), vae=str(vae)), out / "cache" / "train", resume=True)
+    val_cfg = replace(cfg.encode, data=str(data / "validation"), vae=str(vae), every=cfg.val_every, limit=cfg.val_limit)
+    val = encode(val_cfg, out / "cache" / "val", resume=True)
+    return train, val
+
+
+def _post_train(cfg: DemoConfig, vpm_dir: Path, cache: tuple[Path, Path], out: Path) -> Path:
+    from vampo.pipeline.post_train import post_train
+
+    run = out / "post_train"
+    if not (run / "summary.json").is_file():
+        pt = replace(cfg.post_train, policy=str(vpm_dir), latents=str(cache[0]), heldout_latents=str(cache[1]))
+        post_train(pt, run, resume=(run / "checkpoint").exists())
+    return run / "policy"
+
+
+def _train_agm(cfg: DemoConfig, post_vpm: Path, base: Path, cache: tuple[Path, Path], out: Path) -> Path:
+    from vampo.pipeline.train_agm import train_agm
+
+    run = out / "agm"
+    if not (run / "policy" / "vampo_policy.json").is_file():
+        ta = replace(cfg.train_agm, vpm=str(post_vpm), latents=str(cache[0]), heldout_latents=str(cache[1]),
+                     init=str(base))  # fmt: skip
+        train_agm(ta, run, resume=(run / "checkpoint").exists())
+    return run / "policy"
+
+
+def _evaluate(cfg: DemoConfig, name: str, policy: Any, encoder: Any, out: Path) -> dict[str, Any]:
+    from vampo.pipeline.evaluate import evaluate
+
+    run = out / "eval" / name
+    if (run / "results.json").is_file():
+        return json.loads((run / "results.json").read_text())
+    return evaluate(replace(cfg.evaluate, policy=name), run, policy=policy, encoder=encoder)
+
+
+# ---- held-out visual dynamics ----------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def heldout_predictions(
+    vpms: dict[str, Any], dataset: Any, n: int, num_steps: int, seed: int
+) -> tuple[dict[str, Tensor], Tensor]:
+    """ODE predictions (N, F, C, h, w) of every VPM from the SAME x_T on held-out windows 0..n−1, and the expert."""
+    from vampo.data.latents import collate_latents
+    from vampo.diffusion import karras_sigmas
+    from vampo.eval.video import sample_with_fixed_noise
+    from vampo.pipeline.pretrain_vpm import cond_from_batch
+
+    n = min(n, len(dataset))
+    if n < 1:
+        raise ValueError("the held-out latent cache is empty")
+    batch = collate_latents([dataset[i] for i in range(n)])
+    x0 = batch["latents"].float()  # (N, F, C, h, w)
+    preds = {}
+    for name, vpm in vpms.items():
+        c = vpm.cfg.cond
+        cond = cond_from_batch(batch, torch.device("cpu"))
+        sigmas = karras_sigmas(num_steps, c.sigma_min, c.sigma_max)
+        x_T = sigmas[0] * torch.randn(x0.shape, generator=torch.Generator().manual_seed(seed))
+        preds[name] = sample_with_fixed_noise(vpm, cond, sigmas, x_T)
+    return preds, x0
+
+
+def latent_metrics(preds: dict[str, Tensor], x0: Tensor) -> dict[str, dict[str, Any]]:
+    """Per-window latent L1 and cosine of the predicted future frames 1..F−1 (frame 0 is the condition)."""
+    from vampo.eval.video import latent_cos, latent_l1
+
+    fut = slice(1, None)
+    out = {}
+    copy = x0[:, :1].expand_as(x0)
+    for name, p in {**preds, "copy_first_frame": copy}.items():
+        l1, cos = latent_l1(p[:, fut], x0[:, fut]), latent_cos(p[:, fut], x0[:, fut])
+        out[name] = {"l1": float(l1.mean()), "cos": float(cos.mean()), "l1_per_sample": l1.tolist(),
+                     "cos_per_sample": cos.tolist()}  # fmt: skip
+    return out
+
+
+def _to_uint8(frames: Tensor) -> np.ndarray:
+    """(F, 3, S, S) in [−1, 1] → (F, S, S, 3) uint8."""
+    return ((frames.clamp(-1, 1) + 1) * 127.5).round().byte().permute(0, 2, 3, 1).numpy()
+
+
+@torch.no_grad()
+def write_heldout_videos(vae: Any, preds: dict[str, Tensor], x0: Tensor, n: int, out: Path) -> list[Path]:
+    """GIFs of `n` held-out windows, decoded and tiled: expert | one column per prediction."""
+    from vampo.eval.video import side_by_side, write_video
+    from vampo.models.vae import decode
+
+    paths = []
+    for i in range(min(n, x0.shape[0])):
+        clips = {"expert": x0[i : i + 1], **{k: v[i : i + 1] for k, v in preds.items()}}
+        videos = {k: _to_uint8(decode(vae, v)[0]) for k, v in clips.items()}  # (F, S, S, 3) each
+        paths.append(write_video(side_by_side(videos, scale=3), out / f"heldout_{i:02d}.gif", fps=3))
+    return paths
+
+
+# ---- the demo --------------------------------------------------------------------------------------------------
+
+
+def _base_dir(base: str) -> Path:
+    from vampo.models.assets import shipped_policy_dir
+
+    path = shipped_policy_dir() if base == "shipped" else Path(base)
+    if not (path / "vampo_policy.json").is_file():
+        raise FileNotFoundError(f"demo config key 'base': {path} is not a policy folder (no vampo_policy.json)")
+    return path
+
+
+def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
+    """Run (or resume) the demo into `out`; returns report.json's content."""
+    from vampo.data.latents import LatentDataset
+    from vampo.data.text import SentenceEncoder
+    from vampo.eval.protocol import paired_bootstrap_diff
+    from vampo.models.policy import VideoActionPolicy
+    from vampo.models.vpm import VideoPredictionModel
+    from vampo.pipeline.analyze import analyze_er
+
+    out = Path(out)
+    if cfg.cpu_threads < 1:
+        raise ValueError(f"demo config key 'cpu_threads' must be >= 1, got {cfg.cpu_threads}")
+    torch.set_num_threads(cfg.cpu_threads)
+    runlog = RunLog(out, cfg)
+    walls: dict[str, float] = {}
+    t_all = time.time()
+
+    def timed(name: str, fn, *args):
+        t = time.time()
+        log.info("demo: %s", name)
+        res = fn(*args)
+        walls[name] = round(time.time() - t, 1)
+        runlog.log(len(walls), stage=name, wall_s=walls[name])
+        return res
+
+    base_dir = _base_dir(cfg.base)
+    data = timed("data", _data, cfg, out)
+    cache = timed("encode", _encode, cfg, data, base_dir / "vpm", out)
+    post_dir = timed("post_train", _post_train, cfg, base_dir / "vpm", cache, out)
+    agm_dir = timed("train_agm", _train_agm, cfg, post_dir, base_dir, cache, out)
+
+    base = VideoActionPolicy.from_pretrained(base_dir).eval()
+    post_vpm = VideoPredictionModel.from_pretrained(post_dir).eval()
+    policies = {
+        "base": base,
+        "post_vpm": VideoActionPolicy.from_pretrained(base_dir, vpm=post_vpm).eval(),
+        "post_vpm_post_agm": VideoActionPolicy.from_pretrained(agm_dir).eval(),
+    }
+
+    def visual() -> dict[str, Any]:
+        preds, x0 = heldout_predictions({"base": base.vpm, "post_vpm": post_vpm}, LatentDataset(cache[1]),
+                                        cfg.heldout, cfg.latent_steps, cfg.seed)  # fmt: skip
+        m = latent_metrics(preds, x0)
+        m["l1_change"] = paired_bootstrap_diff(m["base"]["l1_per_sample"], m["post_vpm"]["l1_per_sample"])
+        m["cos_change"] = paired_bootstrap_diff(m["base"]["cos_per_sample"], m["post_vpm"]["cos_per_sample"])
+        if base.vpm.vae is not None:
+            named = {"base": preds["base"], "post-trained": preds["post_vpm"]}
+            write_heldout_videos(base.vpm.vae, named, x0, cfg.videos, out / "videos")
+        return m
+
+    lat = timed("latent_metrics", visual)
+    encoder = SentenceEncoder()
+    results = {name: timed(f"evaluate_{name}", _evaluate, cfg, name, p, encoder, out) for name, p in policies.items()}
+    er: dict[str, Any] = {}
+    if cfg.er.states > 0:
+        er_path = out / "er" / "er.json"
+        er = (json.loads(er_path.read_text()) if er_path.is_file()
+              else timed("analyze_er", analyze_er, cfg.er, out / "er", policies, encoder))  # fmt: skip
+
+    report = build_report(cfg, results, lat, er, walls, out)
+    report["wall_s"] = round(time.time() - t_all, 1)
+    (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
+    write_report_md(report, out)
+    runlog.log(len(walls) + 1, stage="report", total_wall_s=report["wall_s"])
+    runlog.close()
+    return report
+
+
+def _paired_chains(a: dict[str, Any], b: dict[str, Any]) -> dict[str, float]:
+    """Avg Len of `b` − `a` on the same chains (tasks completed per chain, paired), with a bootstrap interval."""
+    from vampo.eval.protocol import paired_bootstrap_diff
+
+    return paired_bootstrap_diff([c["completed"] for c in a["chains"]], [c["completed"] for c in b["chains"]])
+
+
+def build_report(
+    cfg: DemoConfig,
+    results: dict[str, dict[str, Any]],
+    lat: dict[str, Any],
+    er: dict[str, Any],
+    walls: dict[str, float],
+    out: Path,
+) -> dict[str, Any]:
+    """report.json (DESIGN.md §8): one row per variant, plus the comparisons and where the pictures are."""
+    vpm_of = {"base": "base", "post_vpm": "post_vpm", "post_vpm_post_agm": "post_vpm"}
+    rows = []
+    for name in ROWS:
+        r = results[name]
+        row = {
+            "name": name,
+            "vpm": "post-trained" if vpm_of[name] != "base" else "base",
+            "agm": "retrained on post-trained features" if name == "post_vpm_post_agm" else "base",
+            "success_in_a_row": r["success_in_a_row"],
+            "avg_len": r["avg_len"],
+            "avg_len_ci95": r["avg_len_ci95"],
+            "num_chains": r["num_chains"],
+            "latent_l1": lat[vpm_of[name]]["l1"],
+            "latent_cos": lat[vpm_of[name]]["cos"],
+            "per_task_success": {t: v["success_rate"] for t, v in r["per_task"].items()},
+        }
+        if name in er:
+            row.update(avg_er=er[name]["avg_er"], avg_err=er[name]["avg_err"],
+                       avg_entropy_er=er[name].get("avg_entropy_er"))  # fmt: skip
+        rows.append(row)
+    return {
+        "benchmark": "vampo tabletop (CALVIN protocol), scene " + "".join(cfg.evaluate.scenes),
+        "rows": rows,
+        "copy_first_frame": {"latent_l1": lat["copy_first_frame"]["l1"], "latent_cos": lat["copy_first_frame"]["cos"]},
+        "latent_l1_change": lat["l1_change"],
+        "latent_cos_change": lat["cos_change"],
+        "avg_len_change": {
+            "post_vpm": _paired_chains(results["base"], results["post_vpm"]),
+            "post_vpm_post_agm": _paired_chains(results["base"], results["post_vpm_post_agm"]),
+        },
+        "heldout_windows": len(lat["base"]["l1_per_sample"]),
+        "latent_steps": cfg.latent_steps,
+        "stage_wall_s": walls,
+        "files": _plots(results, lat, er, out),
+    }
+
+
+# ---- report.md -------------------------------------------------------------------------------------------------
+
+
+def _plots(results: dict[str, dict[str, Any]], lat: dict[str, Any], er: dict[str, Any], out: Path) -> dict[str, str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files: dict[str, str] = {}
+    colors = {"base": "#7f7f7f", "post_vpm": "#1f77b4", "post_vpm_post_agm": "#d62728"}
+
+    # Success in a row per chain length (the paper's Table 1 as a picture).
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    n = len(results["base"]["success_in_a_row"])
+    w = 0.8 / len(ROWS)
+    for k, name in enumerate(ROWS):
+        r = results[name]
+        ax.bar(np.arange(1, n + 1) + (k - 1) * w, r["success_in_a_row"], w, color=colors[name],
+               label=f"{name} (Avg Len {r['avg_len']:.2f})")  # fmt: skip
+    ax.set_xlabel("tasks completed in a row (≥ k)")
+    ax.set_ylabel("fraction of chains")
+    ax.set_ylim(0, 1)
+    ax.set_xticks(range(1, n + 1))
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "success_in_a_row.png", dpi=120)
+    plt.close(fig)
+    files["success_in_a_row"] = "success_in_a_row.png"
+
+    # Per-task success of every row: which tasks carry the Avg Len (and which never succeed).
+    tasks = sorted({t for r in results.values() for t in r["per_task"]})
+    if tasks:
+        fig, ax = plt.subplots(figsize=(6.5, 0.22 * len(tasks) + 1.2))
+        h = 0.8 / len(ROWS)
+        for k, name in enumerate(ROWS):
+            pt = results[name]["per_task"]
+            vals = [pt[t]["success_rate"] if t in pt else np.nan for t in tasks]
+            ax.barh(np.arange(len(tasks)) + (k - 1) * h, vals, h, color=colors[name], label=name)
+        ax.set_yticks(range(len(tasks)))
+        ax.set_yticklabels(tasks, fontsize=7)
+        ax.invert_yaxis()
+        ax.set_xlim(0, 1)
+        ax.set_xlabel("success rate of attempted subtasks")
+        ax.legend(fontsize=7, loc="lower right")
+        ax.grid(axis="x", alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out / "per_task_success.png", dpi=120)
+        plt.close(fig)
+        files["per_task_success"] = "per_task_success.png"
+
+    # Held-out latent L1 per window, base vs post-trained (points below the diagonal improved).
+    a, b = np.asarray(lat["base"]["l1_per_sample"]), np.asarray(lat["post_vpm"]["l1_per_sample"])
+    fig, ax = plt.subplots(figsize=(4, 4))
+    ax.scatter(a, b, s=14, color=colors["post_vpm"])
+    lo, hi = float(min(a.min(), b.min())), float(max(a.max(), b.max()))
+    ax.plot([lo, hi], [lo, hi], color="k", lw=0.8, ls="--", label="no change")
+    copy = lat["copy_first_frame"]["l1"]
+    ax.axhline(copy, color="#2ca02c", lw=0.8, label=f"copy first frame (mean {copy:.4f})")
+    ax.set_xlabel(f"base VPM (mean {a.mean():.4f})")
+    ax.set_ylabel(f"post-trained VPM (mean {b.mean():.4f})")
+    ax.set_title("held-out latent L1 per window", fontsize=10)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "latent_l1.png", dpi=120)
+    plt.close(fig)
+    files["latent_l1"] = "latent_l1.png"
+
+    for key, rel in (("grpo_reward", "post_train/reward.png"), ("grpo_heldout_l1", "post_train/heldout_l1.png"),
+                     ("er_spectrum", "er/er_spectrum.png")):  # fmt: skip
+        if (out / rel).is_file():
+            files[key] = rel
+    videos = sorted(p.relative_to(out).as_posix() for p in (out / "videos").glob("*.gif"))
+    files.update({f"heldout_video_{i}": v for i, v in enumerate(videos)})
+    for name in ROWS:
+        gifs = sorted((out / "eval" / name / "videos").glob("*.gif"))
+        if gifs:
+            files[f"chain_video_{name}"] = gifs[0].relative_to(out).as_posix()
+    return files
+
+
+def _fmt(v: Any, digits: int = 3) -> str:
+    return "—" if v is None else f"{v:.{digits}f}"
+
+
+def write_report_md(report: dict[str, Any], out: Path) -> Path:
+    """report.md: the tables of report.json with the plots and videos embedded."""
+    rows, files = report["rows"], report["files"]
+    n = len(rows[0]["success_in_a_row"])
+    lines = [f"# VAMPO demo — {report['benchmark']}", ""]
+    lines += [
+        "Three variants of the same video action model, evaluated on the same chains with the same noise "
+        "(the paper's Table 1 rows). Latent metrics: held-out windows, ODE predictions from the same x_T, "
+        "future frames only.",
+        "",
+        "| variant | " + " | ".join(f"{k}" for k in range(1, n + 1)) + " | Avg Len (95 % CI) | latent L1 ↓ | "
+        "latent cos ↑ | Avg ER | Avg ERR |",
+        "|---|" + "---|" * n + "---|---|---|---|---|",
+    ]
+    for r in rows:
+        ci = r["avg_len_ci95"]
+        sr = " | ".join(f"{x:.2f}" for x in r["success_in_a_row"])
+        lines.append(
+            f"| `{r['name']}` | {sr} | {r['avg_len']:.3f} [{ci[0]:.2f}, {ci[1]:.2f}] | {r['latent_l1']:.4f} | "
+            f"{r['latent_cos']:.4f} | {_fmt(r.get('avg_er'), 2)} | {_fmt(r.get('avg_err'), 3)} |"
+        )
+    c, d = report["copy_first_frame"], report["latent_l1_change"]
+    lines += [
+        "",
+        f"Chains: {rows[0]['num_chains']} of {n}. Columns 1..{n}: fraction of chains with at least k tasks "
+        "completed in a row; Avg Len is their sum.",
+        "",
+        f"- Copy-the-first-frame baseline: latent L1 {c['latent_l1']:.4f}, cos {c['latent_cos']:.4f}.",
+        f"- Post-trained − base latent L1: {d['mean_diff']:+.4f}, 95 % paired bootstrap interval "
+        f"[{d['ci95_low']:+.4f}, {d['ci95_high']:+.4f}] over {report['heldout_windows']} windows.",
+    ]
+    for name, ch in report["avg_len_change"].items():
+        lines.append(
+            f"- `{name}` − `base` Avg Len: {ch['mean_diff']:+.3f}, 95 % paired interval "
+            f"[{ch['ci95_low']:+.3f}, {ch['ci95_high']:+.3f}]."
+        )
+    lines += ["", "## Pictures", ""]
+    captions = {
+        "success_in_a_row": "Tasks completed in a row",
+        "latent_l1": "Held-out latent L1 per window (below the diagonal: the post-trained VPM is closer)",
+        "grpo_reward": "GRPO: mean reward per iteration",
+        "grpo_heldout_l1": "GRPO: held-out latent L1 during post-training",
+        "er_spectrum": "Normalised cumulative singular values of ∂a/∂v",
+        "per_task_success": "Success per task (attempted subtasks)",
+    }
+    for key, cap in captions.items():
+        if key in files:
+            lines += [f"**{cap}**", "", f"![{cap}]({files[key]})", ""]
+    vids = [v for k, v in files.items() if k.startswith("heldout_video")]
+    if vids:
+        lines += ["**Held-out clips, decoded: expert | base | post-trained**", ""]
+        lines += [f"![held-out clip {i}]({v})" for i, v in enumerate(vids)] + [""]
+    chains = [(k.removeprefix("chain_video_"), v) for k, v in files.items() if k.startswith("chain_video_")]
+    if chains:
+        lines += ["**Closed loop (static camera, first chain)**", ""]
+        lines += [f"`{name}`: ![{name}]({v})" for name, v in chains] + [""]
+    lines += ["## Per-task success", "", "| task | " + " | ".join(f"`{r['name']}`" for r in rows) + " |",
+              "|---|" + "---|" * len(rows)]  # fmt: skip
+    tasks = sorted({t for r in rows for t in r["per_task_success"]})
+    for t in tasks:
+        lines.append(f"| {t} | " + " | ".join(_fmt(r["per_task_success"].get(t), 2) for r in rows) + " |")
+    walls = report.get("stage_wall_s", {})
+    lines += ["", "## Stage wall times (s)", "", " · ".join(f"{k} {v}" for k, v in walls.items()), ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path

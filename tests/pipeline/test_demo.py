@@ -1,0 +1,85 @@
+"""`vampo demo` / `vampo ablate` end to end on their smoke presets (the shipped policy, toy-sized stages)."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from vampo.config import load_config
+from vampo.pipeline.demo import ROWS, DemoConfig, demo, latent_metrics
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    report = demo(load_config(DemoConfig, "smoke", stage="demo"), out)
+    return out, report
+
+
+def test_demo_smoke_report(smoke_run):
+    out, report = smoke_run
+    on_disk = json.loads((out / "report.json").read_text())
+    assert on_disk["rows"] == report["rows"]
+    assert [r["name"] for r in report["rows"]] == list(ROWS)
+    for r in report["rows"]:
+        sr = r["success_in_a_row"]
+        assert len(sr) == 2 and all(a >= b for a, b in zip(sr, sr[1:], strict=False))
+        assert r["avg_len"] == pytest.approx(sum(sr))  # Avg Len is the sum of the success-in-a-row fractions
+        assert r["latent_l1"] > 0 and -1 <= r["latent_cos"] <= 1
+        assert 1 <= r["avg_er"] and 0 < r["avg_err"] <= 1
+    base, post_vpm, post_both = report["rows"]
+    assert post_vpm["latent_l1"] == post_both["latent_l1"]  # the same post-trained VPM
+    assert base["avg_er"] != post_both["avg_er"]  # the retrained AGM is another function of v
+    for rel in report["files"].values():
+        assert (out / rel).is_file(), rel
+    md = (out / "report.md").read_text()
+    assert "| `post_vpm_post_agm` |" in md and "success_in_a_row.png" in md
+    # The post-trained VPM folder is complete (UNet + VAE), so `vampo evaluate vpm=` takes it as is.
+    assert (out / "post_train" / "policy" / "vae" / "config.json").is_file()
+
+
+def test_demo_rerun_skips_finished_stages(smoke_run):
+    out, report = smoke_run
+    t = time.time()
+    again = demo(load_config(DemoConfig, "smoke", stage="demo"), out)
+    assert again["rows"] == report["rows"]
+    assert time.time() - t < 0.6 * report["wall_s"] + 5
+
+
+def test_ablate_smoke_reuses_the_demo_data(smoke_run):
+    from vampo.pipeline.ablate import AblateConfig, ablate
+
+    out, report = smoke_run
+    table = ablate(load_config(AblateConfig, "smoke", ["variants={ddpo: [grpo.algo=ddpo]}"], stage="ablate"), out)
+    names = [r["name"] for r in table["rows"]]
+    assert names == ["base", "ddpo"]
+    assert table["rows"][0]["avg_len"] == report["rows"][0]["avg_len"]  # the same base evaluation
+    ddpo = table["rows"][1]
+    assert ddpo["overrides"] == ["grpo.algo=ddpo"] and ddpo["iterations"] == 2
+    assert "latent_l1_change" in ddpo and (out / "ablation.md").is_file()
+    cfg = json.loads((out / "variants" / "ddpo" / "post_train" / "summary.json").read_text())
+    assert cfg["iterations"] == 2
+
+
+def test_ablate_rejects_an_unknown_override_key(tmp_path):
+    from vampo.config import ConfigError
+    from vampo.pipeline.ablate import AblateConfig, ablate
+
+    cfg = load_config(AblateConfig, "smoke", ["variants={bad: [grpo.nope=1]}"], stage="ablate")
+    with pytest.raises(ConfigError, match=r"variants\.bad.*grpo\.nope"):
+        ablate(cfg, tmp_path)
+
+
+def test_latent_metrics_of_copying_equal_the_baseline():
+    g = torch.Generator().manual_seed(0)
+    x0 = torch.randn(5, 4, 2, 3, 3, generator=g)
+    copy = x0[:, :1].expand_as(x0).clone()
+    m = latent_metrics({"copy": copy, "exact": x0.clone()}, x0)
+    assert m["copy"]["l1"] == pytest.approx(m["copy_first_frame"]["l1"])
+    assert m["exact"]["l1"] == 0 and m["exact"]["cos"] == pytest.approx(1.0)
+    want = (copy[:, 1:] - x0[:, 1:]).abs().flatten(1).mean(1).numpy()
+    np.testing.assert_allclose(m["copy"]["l1_per_sample"], want, rtol=1e-6)
