@@ -1,1 +1,2 @@
-"""Environments: the shared protocol and the built-in tabletop benchmark (`vampo.envs.tabletop`)."""
+"""Environments: the shared protocol, the built-in tabletop benchmark (`vampo.envs.tabletop`) and the MetaWorld
+adapter (`vampo.envs.metaworld`, docs/metaworld.md)."""

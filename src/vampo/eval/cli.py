@@ -9,10 +9,12 @@ import json
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "evaluate",
-        help="closed-loop evaluation by CALVIN's chain protocol on the built-in benchmark",
-        description="Presets: vampo/configs/evaluate_*.yaml. policy=shipped|expert|random|PATH, vpm=PATH.",
+        help="closed-loop evaluation: CALVIN's chain protocol on the built-in benchmark, or MetaWorld success",
+        description="Presets: vampo/configs/evaluate_*.yaml (tabletop), evaluate_metaworld_*.yaml (--env metaworld). "
+        "policy=shipped|expert|random|PATH, vpm=PATH.",
     )
-    p.add_argument("--preset", default="smoke", help="smoke | full, or a YAML file (default smoke)")
+    p.add_argument("--env", choices=("tabletop", "metaworld"), default="tabletop", help="benchmark (default tabletop)")
+    p.add_argument("--preset", default="smoke", help="smoke | full (metaworld: mt50 too) or a YAML file")
     p.add_argument("--out", required=True, help="run folder (results.json, metrics.jsonl, config.yaml, videos/)")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="e.g. policy=expert num_chains=200")
     p.set_defaults(handler=_evaluate)
@@ -20,6 +22,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _evaluate(args: argparse.Namespace) -> int:
     from vampo.config import load_config
+
+    if args.env == "metaworld":
+        from vampo.pipeline.evaluate_metaworld import STAGE, MetaWorldEvaluateConfig, evaluate_metaworld
+
+        cfg = load_config(MetaWorldEvaluateConfig, args.preset, list(args.overrides), stage=STAGE)
+        res = evaluate_metaworld(cfg, args.out)
+        per_task = {t: v["success_rate"] for t, v in res["per_task"].items()}
+        print(json.dumps({"policy": res["policy"], "mean_success": res["mean_success"], "per_task": per_task,
+                          "episodes_per_task": res["episodes_per_task"]}))  # fmt: skip
+        return 0
     from vampo.pipeline.evaluate import STAGE, EvaluateConfig, evaluate
 
     cfg = load_config(EvaluateConfig, args.preset, list(args.overrides), stage=STAGE)

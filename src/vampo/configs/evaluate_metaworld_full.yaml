@@ -1,0 +1,5 @@
+# MT10 (the standard 10 tasks), 20 seeded episodes each, MetaWorld's 500-step horizon.
+tasks: mt10
+episodes_per_task: 20
+batch: 10
+record: 2

@@ -1,0 +1,5 @@
+# Two MetaWorld tasks, two episodes each: checks the loop end to end in seconds.
+tasks: reach-v3,push-v3
+episodes_per_task: 2
+batch: 4
+record: 1
