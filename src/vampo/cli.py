@@ -61,8 +61,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     try:
         return int(args.handler(args) or 0)
-    except (UserError, ValueError, FileNotFoundError, KeyError) as err:
-        # User-facing errors name the file, key or value at fault; no traceback unless --verbose.
+    except (UserError, ValueError, FileNotFoundError, KeyError, ImportError) as err:
+        # User-facing errors name the file, key or value at fault (or the package to install); no traceback
+        # unless --verbose.
         if args.verbose:
             raise
         msg = err.args[0] if isinstance(err, KeyError) and err.args else err

@@ -62,10 +62,13 @@ def run_chains(
     gripper_size: int = 32,
     record: int = 0,
     progress: bool = True,
+    env: Any = None,
 ) -> EvalResult:
-    """Run every (scene, start state, chain) with `controller`; returns chain results and the summary."""
-    from vampo.envs.tabletop.env import TabletopVecEnv
+    """Run every (scene, start state, chain) with `controller`; returns chain results and the summary.
 
+    `env`: a pre-built VecEnv with one env per sequence and an `.oracle` (e.g. `vampo.envs.calvin.CalvinVecEnv`);
+    None builds a `TabletopVecEnv` of the sequences' scenes (`image_size`, `gripper_size` apply only then).
+    """
     if not sequences:
         raise ValueError("no evaluation sequences given")
     n = len(sequences)
@@ -74,7 +77,12 @@ def run_chains(
     lengths = np.array([len(c) for c in chains])
     if (lengths == 0).any():
         raise ValueError("every chain needs at least one subtask")
-    env = TabletopVecEnv(n, scenes, image_size, gripper_size)
+    if env is None:
+        from vampo.envs.tabletop.env import TabletopVecEnv
+
+        env = TabletopVecEnv(n, scenes, image_size, gripper_size)
+    elif env.num_envs != n:
+        raise ValueError(f"env has {env.num_envs} envs for {n} sequences (one env per sequence)")
     states = {k: np.stack([np.asarray(st[k]) for _, st, _ in sequences]) for k in ("robot_obs", "scene_obs")}
     obs = env.reset(states=states)
     results = [ChainResult(scenes[i], chains[i]) for i in range(n)]
@@ -117,7 +125,7 @@ def run_chains(
         active &= ~finished & ~timeout
         nxt = ok & active
         if nxt.any():
-            for key in ("robot_obs", "scene_obs"):
+            for key in sub_start:  # every key: an env's extra state (e.g. CALVIN's `info`) is the oracle's input too
                 sub_start[key][nxt] = now[key][nxt]
             sub_steps[nxt] = 0
             ptr[nxt] = queue.shape[1]  # drop the rest of the old chunk: re-plan for the new instruction
