@@ -10,7 +10,7 @@ experts, random actions), so every baseline goes through the same loop.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -179,12 +179,13 @@ class RandomController:
 class PolicyController:
     """A learned policy with `predict_actions(obs_batch, lang_emb_batch, generator) -> (B, K, 7)`.
 
-    Instructions are the evaluation paraphrases (kept apart from training ones), embedded once each.
-    Only the envs that need a new chunk are passed to the policy, in one batched call.
+    Instructions are the tabletop's evaluation paraphrases (kept apart from training ones) unless `instruction`
+    maps task → sentence (MetaWorld's task sentences, CALVIN's validation annotations); each is embedded once
+    per subtask. Only the envs that need a new chunk are passed to the policy, in one batched call.
     """
 
     def __init__(self, policy: Any, n: int, encoder: Any, cameras: Sequence[str], seed: int = 0,
-                 instruction_split: str = "eval"):  # fmt: skip
+                 instruction_split: str = "eval", instruction: Callable[[str], str] | None = None):  # fmt: skip
         from vampo.envs.tabletop.instructions import instructions
 
         self.policy = policy
@@ -192,7 +193,7 @@ class PolicyController:
         self.cameras = tuple(cameras)
         self.lang = np.zeros((n, encoder.dim), np.float32)
         self.generator = torch.Generator().manual_seed(seed)
-        self._instruction = lambda task: instructions(task, instruction_split)[0]
+        self._instruction = instruction or (lambda task: instructions(task, instruction_split)[0])
 
     def begin(self, state, tasks, mask):
         idx = np.flatnonzero(mask)

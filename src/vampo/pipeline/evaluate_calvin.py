@@ -54,7 +54,8 @@ class CalvinPolicyController:
     def __init__(self, policy: Any, n: int, encoder: Any, annotations: dict[str, str], seed: int = 0):
         from vampo.eval.closed_loop import PolicyController
 
-        self.inner = PolicyController(policy, n, encoder, policy.cfg.cameras, seed=seed)
+        self.inner = PolicyController(policy, n, encoder, policy.cfg.cameras, seed=seed,
+                                      instruction=annotations.__getitem__)  # fmt: skip
         self.annotations = annotations
 
     def begin(self, state, tasks, mask):
@@ -62,8 +63,7 @@ class CalvinPolicyController:
         missing = sorted({tasks[i] for i in idx if tasks[i] not in self.annotations})
         if missing:
             raise ValueError(f"no CALVIN validation instruction for task(s) {missing}")
-        if idx.size:
-            self.inner.lang[idx] = self.inner.encoder.encode([self.annotations[tasks[i]] for i in idx])
+        self.inner.begin(state, tasks, mask)
 
     def act(self, obs, state, mask):
         return self.inner.act(obs, state, mask)

@@ -62,9 +62,8 @@ def policy_controller(policy: Any, n: int, encoder: Any, seed: int = 0) -> Any:
     """`vampo.eval.closed_loop.PolicyController` instructed with the MetaWorld task sentences."""
     from vampo.eval.closed_loop import PolicyController
 
-    ctrl = PolicyController(policy, n, encoder, policy.cfg.cameras, seed=seed)
-    ctrl._instruction = instruction  # one sentence per MetaWorld task (the tabletop paraphrases do not apply)
-    return ctrl
+    # One sentence per MetaWorld task (the tabletop paraphrases do not apply).
+    return PolicyController(policy, n, encoder, policy.cfg.cameras, seed=seed, instruction=instruction)
 
 
 def run_episodes(
