@@ -83,5 +83,7 @@ def test_feature_cache_matches_the_vpm_and_init_copies_the_heads(tmp_path):
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     # Without the cache the VPM runs every step; the stage still trains.
     nocache = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, feature_cache=False,
-                             loop=LoopConfig(steps=1, **loop))  # fmt: skip
+                             binarize_gripper=False, loop=LoopConfig(steps=1, **loop))  # fmt: skip
     assert "loss" in train_agm(nocache, tmp_path / "n", progress=False)
+    continuous = VideoActionPolicy.from_pretrained(tmp_path / "n" / "policy")
+    assert pa.cfg.binarize_gripper and not continuous.cfg.binarize_gripper

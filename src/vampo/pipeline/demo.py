@@ -218,6 +218,7 @@ def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
     if cfg.cpu_threads < 1:
         raise ValueError(f"demo config key 'cpu_threads' must be >= 1, got {cfg.cpu_threads}")
     torch.set_num_threads(cfg.cpu_threads)
+    resumed = any((out / d).exists() for d in ("post_train", "agm", "eval"))
     runlog = RunLog(out, cfg)
     walls: dict[str, float] = {}
     t_all = time.time()
@@ -256,6 +257,19 @@ def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
         return m
 
     lat = timed("latent_metrics", visual)
+
+    def actions() -> dict[str, Any]:
+        # Is the action head the bottleneck? Its sampled chunks vs the expert's, against the mean-action guess.
+        from vampo.pipeline.train_agm import heldout_action_mse
+
+        val, train = LatentDataset(cache[1]), LatentDataset(cache[0])
+        idx = list(range(min(cfg.heldout, len(val))))
+        mean = torch.stack([torch.as_tensor(train[i]["actions"]) for i in range(len(train))]).float().mean(0)
+        target = torch.stack([torch.as_tensor(val[i]["actions"]) for i in idx]).float()  # (N, K, 7)
+        out = {name: heldout_action_mse(p, val, idx, cfg.seed) for name, p in policies.items()}
+        return {"action_mse": out, "mean_action_mse": float(((target - mean) ** 2).mean())}
+
+    act = timed("action_mse", actions)
     encoder = SentenceEncoder()
     results = {name: timed(f"evaluate_{name}", _evaluate, cfg, name, p, encoder, out) for name, p in policies.items()}
     er: dict[str, Any] = {}
@@ -265,7 +279,11 @@ def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
               else timed("analyze_er", analyze_er, cfg.er, out / "er", policies, encoder))  # fmt: skip
 
     report = build_report(cfg, results, lat, er, walls, out)
+    for row in report["rows"]:
+        row["action_mse"] = act["action_mse"][row["name"]]
+    report["mean_action_mse"] = act["mean_action_mse"]
     report["wall_s"] = round(time.time() - t_all, 1)
+    report["resumed"] = resumed  # True: finished stages were skipped, so the wall times are this invocation's
     (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
     write_report_md(report, out)
     runlog.log(len(walls) + 1, stage="report", total_wall_s=report["wall_s"])
@@ -370,6 +388,9 @@ def _plots(results: dict[str, dict[str, Any]], lat: dict[str, Any], er: dict[str
         ax.set_yticklabels(tasks, fontsize=7)
         ax.invert_yaxis()
         ax.set_xlim(0, 1)
+        if not any(v["success_rate"] > 0 for r in results.values() for v in r["per_task"].values()):
+            ax.text(0.5, 0.5, "no subtask completed by any variant", transform=ax.transAxes, ha="center",
+                    va="center", color="#d62728", fontsize=11)  # fmt: skip
         ax.set_xlabel("success rate of attempted subtasks")
         ax.legend(fontsize=7, loc="lower right")
         ax.grid(axis="x", alpha=0.3)
@@ -408,6 +429,32 @@ def _plots(results: dict[str, dict[str, Any]], lat: dict[str, Any], er: dict[str
     return files
 
 
+def _diagnosis(report: dict[str, Any]) -> list[str]:
+    """What the numbers say about where the actions are lost (computed from the report, nothing assumed)."""
+    rows = report["rows"]
+    mse = ", ".join(f"`{r['name']}` {r['action_mse']:.3f}" for r in rows if "action_mse" in r)
+    lines = ["", "### Where the actions stand", ""]
+    if mse:
+        lines.append(f"- Held-out action MSE of sampled chunks vs the expert's: {mse}; always predicting the mean "
+                     f"training action scores {report['mean_action_mse']:.3f}.")  # fmt: skip
+    ers = [r["avg_er"] for r in rows if r.get("avg_er") is not None]
+    if ers:
+        lines.append(f"- Avg ER of ∂a/∂v: {', '.join(f'{e:.2f}' for e in ers)} (ER 1 = the action chunk follows "
+                     "the visual features along a single direction).")  # fmt: skip
+    tasks = {t for r in rows for t, v in r["per_task_success"].items() if v > 0}
+    if not tasks:
+        lines.append("- No row completes any subtask (per-task table below).")
+        if mse and all(r["action_mse"] >= report["mean_action_mse"] for r in rows):
+            lines.append(
+                "- Every AGM's action error is at or above the mean-action guess: the action head has not learnt "
+                "observation-dependent actions at this scale, so better VPM features cannot show up in closed loop "
+                "yet; the visual-dynamics gain above is measured on the VPM alone."
+            )
+    else:
+        lines.append(f"- Subtasks completed by at least one row: {', '.join(sorted(tasks))}.")
+    return lines
+
+
 def _fmt(v: Any, digits: int = 3) -> str:
     return "—" if v is None else f"{v:.{digits}f}"
 
@@ -436,7 +483,7 @@ def write_report_md(report: dict[str, Any], out: Path) -> Path:
     c, d = report["copy_first_frame"], report["latent_l1_change"]
     lines += [
         "",
-        f"Chains: {rows[0]['num_chains']} of {n}. Columns 1..{n}: fraction of chains with at least k tasks "
+        f"{rows[0]['num_chains']} chains of {n} subtasks. Columns 1..{n}: fraction of chains with at least k tasks "
         "completed in a row; Avg Len is their sum.",
         "",
         f"- Copy-the-first-frame baseline: latent L1 {c['latent_l1']:.4f}, cos {c['latent_cos']:.4f}.",
@@ -448,6 +495,7 @@ def write_report_md(report: dict[str, Any], out: Path) -> Path:
             f"- `{name}` − `base` Avg Len: {ch['mean_diff']:+.3f}, 95 % paired interval "
             f"[{ch['ci95_low']:+.3f}, {ch['ci95_high']:+.3f}]."
         )
+    lines += _diagnosis(report)
     lines += ["", "## Pictures", ""]
     captions = {
         "success_in_a_row": "Tasks completed in a row",
@@ -474,7 +522,8 @@ def write_report_md(report: dict[str, Any], out: Path) -> Path:
     for t in tasks:
         lines.append(f"| {t} | " + " | ".join(_fmt(r["per_task_success"].get(t), 2) for r in rows) + " |")
     walls = report.get("stage_wall_s", {})
-    lines += ["", "## Stage wall times (s)", "", " · ".join(f"{k} {v}" for k, v in walls.items()), ""]
+    note = " (this invocation; finished stages of an earlier run were skipped)" if report.get("resumed") else ""
+    lines += ["", f"## Stage wall times (s){note}", "", " · ".join(f"{k} {v}" for k, v in walls.items()), ""]
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path

@@ -11,7 +11,7 @@ Writes OUT/config.yaml, metrics.jsonl, tb/, checkpoint/ (resumable) and OUT/poli
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -54,6 +54,9 @@ class TrainAGMConfig:
     feature_cache: bool = True
     # Train on the first N windows of `latents` only (0 = all); the demo's AGM retrain uses a subset.
     max_windows: int = 0
+    # Snap the executed gripper action to ±1 (CALVIN's binary gripper); None keeps the preset's. MetaWorld's
+    # experts grip with partial effort, so its data wants False (docs/metaworld.md).
+    binarize_gripper: bool | None = None
     # A policy folder, or "shipped", whose Video Former + AGM weights start training (the demo retrains the
     # base AGM on post-trained features this way); None = a fresh init of preset `policy`.
     init: str | None = None
@@ -109,13 +112,26 @@ def extract_features(
     return FeatureCache(torch.cat(toks), torch.cat(goals), torch.cat(acts))
 
 
+@torch.no_grad()
+def heldout_action_mse(policy: VideoActionPolicy, dataset: Dataset, indices: list[int], seed: int = 0) -> float:
+    """Mean squared error of sampled action chunks (the AGM's own steps) against the expert chunks."""
+    device = policy._device()
+    first, tokens, goal, actions = _inputs(policy, [dataset[j] for j in indices], device)
+    g = torch.Generator(device=device).manual_seed(seed)
+    pred = policy.agm.sample(policy.agm_cond(policy.features(first, tokens, g), goal), g)  # (B, K, 7)
+    return float(((pred - actions) ** 2).mean())
+
+
 def build_policy(cfg: TrainAGMConfig, vpm: VideoPredictionModel, device: torch.device) -> VideoActionPolicy:
     """The policy to train: preset `cfg.policy`, fresh (seeded) or with the heads of `cfg.init`."""
     with torch.random.fork_rng():
         torch.manual_seed(cfg.loop.seed)
         c = vpm.cfg.cond
         text = build_text_encoder(c.text_encoder, c.text_dim, c.text_tokens, cfg.clip_path)
-        policy = VideoActionPolicy(vpm, policy_preset(cfg.policy), text).to(device)
+        preset = policy_preset(cfg.policy)
+        if cfg.binarize_gripper is not None:
+            preset = replace(preset, binarize_gripper=cfg.binarize_gripper)
+        policy = VideoActionPolicy(vpm, preset, text).to(device)
     if cfg.init is not None:
         from vampo.models.assets import shipped_policy_dir
 
@@ -173,10 +189,7 @@ def train_agm(
 
     @torch.no_grad()
     def evaluate(i: int) -> dict[str, float]:
-        first, tokens, goal, actions = _inputs(policy, [eval_ds[j] for j in held], device)
-        g = torch.Generator(device=device).manual_seed(cfg.loop.seed)
-        pred = policy.agm.sample(policy.agm_cond(policy.features(first, tokens, g), goal), g)
-        return {"heldout_action_mse": float(((pred - actions) ** 2).mean())}
+        return {"heldout_action_mse": heldout_action_mse(policy, eval_ds, held, cfg.loop.seed)}
 
     metrics = train_loop(
         cfg.loop,

@@ -5,13 +5,13 @@ clip_path: null
 text_dropout: 0.05
 heldout_latents: /tmp/real/cache_val
 heldout: 32
-eval_every: 0
+eval_every: 300
 eval_steps: 0
 gradient_checkpointing: false
 loop:
-  steps: 400
+  steps: 1900
   batch_size: 8
-  lr: 0.0005
+  lr: 0.0001
   weight_decay: 0.0
   warmup_steps: 50
   grad_clip: 1.0

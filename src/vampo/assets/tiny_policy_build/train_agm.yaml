@@ -1,21 +1,24 @@
-vpm: /tmp/r2/vpm/vpm
+vpm: /tmp/r3/vpm/vpm
 policy: tiny
 latents: /tmp/real/cache
 heldout_latents: /tmp/real/cache_val
 heldout: 32
 clip_path: null
 save_vpm: true
+feature_cache: true
+max_windows: 0
+init: null
 loop:
-  steps: 300
+  steps: 1500
   batch_size: 16
   lr: 0.0003
   weight_decay: 0.01
   warmup_steps: 20
   grad_clip: 1.0
   log_every: 25
-  checkpoint_every: 100
+  checkpoint_every: 250
   seed: 0
   device: auto
   tensorboard: true
   mixed_precision: 'no'
-  threads: 1
+  threads: 2
