@@ -76,47 +76,67 @@ def make_controller(cfg: EvaluateConfig, scenes: list[str], policy: Any = None, 
     return PolicyController(policy, len(scenes), encoder, policy.cfg.cameras, seed=cfg.policy_seed)
 
 
+class ChainTally:
+    """Chain results gathered over batches of `run_chains`, and the run folder's results.json written from them."""
+
+    def __init__(self, record: int = 0):
+        self.record = record  # chains whose video is kept
+        self.completed: list[int] = []
+        self.per_task: dict[str, dict[str, float]] = {}
+        self.chains: list[dict[str, Any]] = []
+        self.videos: list[np.ndarray] = []
+        self.t0 = time.time()
+
+    @property
+    def videos_wanted(self) -> int:
+        return max(0, self.record - len(self.videos))
+
+    def add(self, res: Any) -> None:
+        """Fold in one `run_chains` result (an `EvalResult`)."""
+        self.completed += [c.completed for c in res.chains]
+        self.chains += res.to_json()["chains"]
+        self.videos += res.videos
+        for task, t in res.per_task.items():
+            acc = self.per_task.setdefault(task, {"attempts": 0, "successes": 0})
+            acc["attempts"] += t["attempts"]
+            acc["successes"] += t["successes"]
+
+    def finish(self, chain_len: int, out: Path, runlog: RunLog, **extra: Any) -> dict[str, Any]:
+        """Summary (success in a row, Avg Len + CI), videos/, results.json and the metrics row; returns the result."""
+        from vampo.eval.protocol import summarize_chains
+        from vampo.eval.video import write_video
+
+        for t in self.per_task.values():
+            t["success_rate"] = t["successes"] / t["attempts"]
+        summary = summarize_chains(self.completed, chain_len)
+        summary["wall_s"] = round(time.time() - self.t0, 2)
+        for i, v in enumerate(self.videos):
+            write_video(v, out / "videos" / f"chain_{i:02d}.gif", fps=15)
+        result = {**summary, **extra, "per_task": dict(sorted(self.per_task.items())), "chains": self.chains}
+        (out / "results.json").write_text(json.dumps(result, indent=1))
+        runlog.log(0, **{k: v for k, v in summary.items() if isinstance(v, int | float)})
+        runlog.close()
+        return result
+
+
 def evaluate(
     cfg: EvaluateConfig, out: str | Path, policy: Any = None, encoder: Any = None, progress: bool = True
 ) -> dict[str, Any]:
     """Run `cfg.num_chains` chains; writes results.json, metrics.jsonl, config.yaml and videos/ under `out`."""
     from vampo.envs.tabletop.chains import eval_sequences
     from vampo.eval.closed_loop import run_chains
-    from vampo.eval.video import write_video
 
     out = Path(out)
     runlog = RunLog(out, cfg)
     if policy is None and cfg.policy not in ("expert", "random"):
         policy = load_policy(cfg.policy, cfg.vpm)
     seqs = eval_sequences(cfg.num_chains, cfg.chain_len, cfg.scenes, seed=cfg.seed)
-    t0 = time.time()
-    completed: list[int] = []
-    per_task: dict[str, dict[str, float]] = {}
-    chains_json: list[dict[str, Any]] = []
-    videos: list[np.ndarray] = []
+    tally = ChainTally(cfg.record)
     for start in range(0, len(seqs), cfg.batch):
         part = seqs[start : start + cfg.batch]
         ctrl = make_controller(cfg, [s for s, _, _ in part], policy, encoder)
-        res = run_chains(ctrl, part, cfg.max_steps, cfg.image_size, cfg.gripper_size,
-                         record=max(0, cfg.record - len(videos)), progress=progress)  # fmt: skip
-        completed += [c.completed for c in res.chains]
-        chains_json += res.to_json()["chains"]
-        videos += res.videos
-        for task, t in res.per_task.items():
-            acc = per_task.setdefault(task, {"attempts": 0, "successes": 0})
-            acc["attempts"] += t["attempts"]
-            acc["successes"] += t["successes"]
-    for t in per_task.values():
-        t["success_rate"] = t["successes"] / t["attempts"]
-    from vampo.eval.protocol import summarize_chains
-
-    summary = summarize_chains(completed, cfg.chain_len)
-    summary["wall_s"] = round(time.time() - t0, 2)
-    for i, v in enumerate(videos):
-        write_video(v, out / "videos" / f"chain_{i:02d}.gif", fps=15)
-    result = {**summary, "policy": cfg.policy, "per_task": dict(sorted(per_task.items())), "chains": chains_json}
-    (out / "results.json").write_text(json.dumps(result, indent=1))
-    runlog.log(0, **{k: v for k, v in summary.items() if isinstance(v, int | float)})
-    runlog.close()
-    log.info("avg_len %.3f over %d chains (%s)", summary["avg_len"], summary["num_chains"], cfg.policy)
+        tally.add(run_chains(ctrl, part, cfg.max_steps, cfg.image_size, cfg.gripper_size,
+                             record=tally.videos_wanted, progress=progress))  # fmt: skip
+    result = tally.finish(cfg.chain_len, out, runlog, policy=cfg.policy)
+    log.info("avg_len %.3f over %d chains (%s)", result["avg_len"], result["num_chains"], cfg.policy)
     return result

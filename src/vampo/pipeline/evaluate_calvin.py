@@ -8,9 +8,7 @@ calvin_models installed (docs/benchmark.md, "Real CALVIN").
 
 from __future__ import annotations
 
-import json
 import logging
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -87,9 +85,7 @@ def evaluate_calvin(
     """
     from vampo.envs.calvin import calvin_annotations, calvin_sequences, make_calvin_env
     from vampo.eval.closed_loop import RandomController, run_chains
-    from vampo.eval.protocol import summarize_chains
-    from vampo.eval.video import write_video
-    from vampo.pipeline.evaluate import load_policy
+    from vampo.pipeline.evaluate import ChainTally, load_policy
 
     if cfg.num_chains < 1 or cfg.batch < 1 or cfg.max_steps < 1:
         raise ValueError("num_chains, batch and max_steps must be >= 1")
@@ -114,11 +110,7 @@ def evaluate_calvin(
     if env is None:
         env = make_calvin_env(cfg.dataset_path, min(cfg.batch, len(sequences)))
     width = min(cfg.batch, env.num_envs)
-    t0 = time.time()
-    completed: list[int] = []
-    per_task: dict[str, dict[str, float]] = {}
-    chains_json: list[dict[str, Any]] = []
-    videos: list[np.ndarray] = []
+    tally = ChainTally(cfg.record)
     for start in range(0, len(sequences), width):
         part = sequences[start : start + width]
         part_env = env if len(part) == env.num_envs else env.subset(len(part))
@@ -126,26 +118,10 @@ def evaluate_calvin(
             ctrl: Any = RandomController(len(part), seed=cfg.policy_seed)
         else:
             ctrl = CalvinPolicyController(policy, len(part), encoder, annotations, seed=cfg.policy_seed)
-        res = run_chains(ctrl, part, cfg.max_steps, record=max(0, cfg.record - len(videos)), progress=progress,
-                         env=part_env)  # fmt: skip
-        completed += [c.completed for c in res.chains]
-        chains_json += res.to_json()["chains"]
-        videos += res.videos
-        for task, t in res.per_task.items():
-            acc = per_task.setdefault(task, {"attempts": 0, "successes": 0})
-            acc["attempts"] += t["attempts"]
-            acc["successes"] += t["successes"]
-        log.info("CALVIN chains %d/%d, avg_len so far %.3f", len(completed), len(sequences), np.mean(completed))
-    for t in per_task.values():
-        t["success_rate"] = t["successes"] / t["attempts"]
-    summary = summarize_chains(completed, cfg.chain_len)
-    summary["wall_s"] = round(time.time() - t0, 2)
-    for i, v in enumerate(videos):
-        write_video(v, out / "videos" / f"chain_{i:02d}.gif", fps=15)
-    result = {**summary, "benchmark": "calvin", "dataset_path": cfg.dataset_path, "policy": cfg.policy,
-              "per_task": dict(sorted(per_task.items())), "chains": chains_json}  # fmt: skip
-    (out / "results.json").write_text(json.dumps(result, indent=1))
-    runlog.log(0, **{k: v for k, v in summary.items() if isinstance(v, int | float)})
-    runlog.close()
-    log.info("CALVIN avg_len %.3f over %d chains (%s)", summary["avg_len"], summary["num_chains"], cfg.policy)
+        tally.add(run_chains(ctrl, part, cfg.max_steps, record=tally.videos_wanted, progress=progress, env=part_env))
+        done = tally.completed
+        log.info("CALVIN chains %d/%d, avg_len so far %.3f", len(done), len(sequences), np.mean(done))
+    result = tally.finish(cfg.chain_len, out, runlog, benchmark="calvin", dataset_path=cfg.dataset_path,
+                          policy=cfg.policy)  # fmt: skip
+    log.info("CALVIN avg_len %.3f over %d chains (%s)", result["avg_len"], result["num_chains"], cfg.policy)
     return result
