@@ -54,6 +54,39 @@ class EvalResult:
         }
 
 
+class ChunkQueue:
+    """Per-env action chunks (N, K, 7): the controller is asked only for the envs whose chunk has run out."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self.chunks: np.ndarray | None = None  # (N, K, 7)
+        self.ptr = np.zeros(n, int)  # next action of each env's chunk
+
+    def refill(self, controller: Controller, obs: Any, state: Any, active: np.ndarray) -> None:
+        """One batched `controller.act` for the active envs whose chunk is spent (or dropped)."""
+        need = active & (self.ptr >= (self.chunks.shape[1] if self.chunks is not None else 0))
+        if not need.any():
+            return
+        chunk = np.asarray(controller.act(obs, state, need), dtype=np.float32)
+        if chunk.ndim != 3 or chunk.shape[0] != self.n or chunk.shape[2] != 7:
+            raise ValueError(f"controller returned actions of shape {chunk.shape}, expected ({self.n}, K, 7)")
+        if self.chunks is None or self.chunks.shape[1] != chunk.shape[1]:
+            self.chunks = np.zeros_like(chunk)
+        self.chunks[need] = chunk[need]
+        self.ptr[need] = 0
+
+    def pop(self) -> np.ndarray:
+        """This step's action of every env (N, 7); an env past its chunk repeats the last action."""
+        a = self.chunks[np.arange(self.n), np.minimum(self.ptr, self.chunks.shape[1] - 1)]
+        self.ptr += 1
+        return a
+
+    def drop(self, mask: np.ndarray) -> None:
+        """Discard the rest of these envs' chunks (re-plan on the next refill)."""
+        if self.chunks is not None:
+            self.ptr[mask] = self.chunks.shape[1]
+
+
 def run_chains(
     controller: Controller,
     sequences: Sequence[tuple[str, Mapping[str, np.ndarray], Sequence[str]]],
@@ -91,22 +124,12 @@ def run_chains(
     sub_start = env.get_state()
     sub_steps = np.zeros(n, int)
     controller.begin(sub_start, [c[0] for c in chains], active.copy())
-    queue: np.ndarray | None = None  # (N, K, 7)
-    ptr = np.zeros(n, int)
+    queue = ChunkQueue(n)
     frames: list[np.ndarray] = []
     bar = tqdm(total=int(lengths.sum()), desc="subtasks", disable=not progress, leave=False)
     while active.any():
-        need = active & (ptr >= (queue.shape[1] if queue is not None else 0))
-        if need.any():
-            chunk = np.asarray(controller.act(obs, env.get_state(), need), dtype=np.float32)
-            if chunk.ndim != 3 or chunk.shape[0] != n or chunk.shape[2] != 7:
-                raise ValueError(f"controller returned actions of shape {chunk.shape}, expected ({n}, K, 7)")
-            if queue is None or queue.shape[1] != chunk.shape[1]:
-                queue = np.zeros_like(chunk)
-            queue[need] = chunk[need]
-            ptr[need] = 0
-        a = queue[np.arange(n), np.minimum(ptr, queue.shape[1] - 1)]  # (N, 7)
-        ptr += 1
+        queue.refill(controller, obs, env.get_state(), active)
+        a = queue.pop()  # (N, 7)
         if record:
             frames.append(obs["rgb_static"][:record].copy())
         obs = env.step(a)
@@ -128,7 +151,7 @@ def run_chains(
             for key in sub_start:  # every key: an env's extra state (e.g. CALVIN's `info`) is the oracle's input too
                 sub_start[key][nxt] = now[key][nxt]
             sub_steps[nxt] = 0
-            ptr[nxt] = queue.shape[1]  # drop the rest of the old chunk: re-plan for the new instruction
+            queue.drop(nxt)  # the rest of the old chunk was for the old instruction: re-plan
             controller.begin(now, [chains[i][k[i]] if nxt[i] else None for i in range(n)], nxt)
     bar.close()
     if record:

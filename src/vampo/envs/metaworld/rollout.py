@@ -19,6 +19,7 @@ from vampo.envs.metaworld.actions import absolute_actions
 from vampo.envs.metaworld.env import MetaWorldVecEnv
 from vampo.envs.metaworld.experts import MetaWorldExpert
 from vampo.envs.metaworld.tasks import instruction, task_index
+from vampo.eval.closed_loop import ChunkQueue
 
 FRAME_KEYS = ("rgb_static", "rgb_gripper", "depth_static", "depth_gripper", "robot_obs", "scene_obs")
 
@@ -94,8 +95,7 @@ def run_episodes(
     slot_tasks: list[str | None] = list(tasks) + [None] * (n - m)
     controller.begin(env.get_state(), slot_tasks, active.copy())
     steps = np.zeros(n, int)
-    queue: np.ndarray | None = None  # (N, K, 7)
-    ptr = np.zeros(n, int)
+    queue = ChunkQueue(n)
     keys = [k for k in FRAME_KEYS if k in obs]
     rec: list[dict[str, list[np.ndarray]]] = [{k: [] for k in (*keys, "rel")} for _ in range(m)] if record else []
     vid: list[list[np.ndarray]] = [[] for _ in range(min(video, m))]
@@ -105,18 +105,8 @@ def run_episodes(
             vid[i].append(obs["rgb_static"][i].copy() if env.images else env.render([i])[0])
 
     while active.any():
-        state = env.get_state()
-        need = active & (ptr >= (queue.shape[1] if queue is not None else 0))
-        if need.any():
-            chunk = np.asarray(controller.act(obs, state, need), dtype=np.float32)
-            if chunk.ndim != 3 or chunk.shape[0] != n or chunk.shape[2] != 7:
-                raise ValueError(f"controller returned actions of shape {chunk.shape}, expected ({n}, K, 7)")
-            if queue is None or queue.shape[1] != chunk.shape[1]:
-                queue = np.zeros_like(chunk)
-            queue[need] = chunk[need]
-            ptr[need] = 0
-        a = np.clip(queue[np.arange(n), np.minimum(ptr, queue.shape[1] - 1)], -1.0, 1.0)  # (N, 7)
-        ptr += 1
+        queue.refill(controller, obs, env.get_state(), active)
+        a = np.clip(queue.pop(), -1.0, 1.0)  # (N, 7)
         act_idx = np.flatnonzero(active)
         snap(act_idx)
         for i in act_idx:
