@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from vampo.config import load_config
-from vampo.pipeline.demo import ROWS, DemoConfig, demo, latent_metrics
+from vampo.eval.video import latent_metrics
+from vampo.pipeline.demo import ROWS, DemoConfig, demo
 
 
 @pytest.fixture(scope="module")

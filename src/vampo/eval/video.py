@@ -28,6 +28,19 @@ def latent_cos(pred: Tensor, target: Tensor) -> Tensor:
     return torch.nn.functional.cosine_similarity(pred.float().flatten(1), target.float().flatten(1), dim=1)
 
 
+def latent_metrics(preds: Mapping[str, Tensor], x0: Tensor) -> dict[str, dict[str, Any]]:
+    """Per-window latent L1 and cosine of predicted future frames 1..F−1 of (N, F, C, h, w) clips (frame 0 is the
+    condition), for every prediction and for copying the first frame forward (`copy_first_frame`)."""
+    fut = slice(1, None)
+    out = {}
+    copy = x0[:, :1].expand_as(x0)
+    for name, p in {**preds, "copy_first_frame": copy}.items():
+        l1, cos = latent_l1(p[:, fut], x0[:, fut]), latent_cos(p[:, fut], x0[:, fut])
+        out[name] = {"l1": float(l1.mean()), "cos": float(cos.mean()), "l1_per_sample": l1.tolist(),
+                     "cos_per_sample": cos.tolist()}  # fmt: skip
+    return out
+
+
 @torch.no_grad()
 def sample_with_fixed_noise(
     denoiser: Callable[[Tensor, Tensor, Any], Tensor],

@@ -54,6 +54,7 @@ def ablate(cfg: AblateConfig, out: str | Path) -> dict[str, Any]:
     from vampo.data.latents import LatentDataset
     from vampo.data.text import SentenceEncoder
     from vampo.eval.protocol import paired_bootstrap_diff
+    from vampo.eval.video import latent_metrics
     from vampo.models.policy import VideoActionPolicy
     from vampo.models.vpm import VideoPredictionModel
     from vampo.pipeline.demo import (
@@ -63,9 +64,8 @@ def ablate(cfg: AblateConfig, out: str | Path) -> dict[str, Any]:
         _evaluate,
         _paired_chains,
         _post_train,
-        heldout_predictions,
-        latent_metrics,
     )
+    from vampo.pipeline.pretrain_vpm import heldout_predictions
     from vampo.runlog import RunLog
 
     out = Path(out)
@@ -90,7 +90,8 @@ def ablate(cfg: AblateConfig, out: str | Path) -> dict[str, Any]:
 
     base = VideoActionPolicy.from_pretrained(base_dir).eval()
     vpms = {"base": base.vpm, **{n: VideoPredictionModel.from_pretrained(p).eval() for n, p in vpm_dirs.items()}}
-    preds, x0 = heldout_predictions(vpms, LatentDataset(cache[1]), d.heldout, d.latent_steps, d.seed)
+    val = LatentDataset(cache[1])
+    preds, x0 = heldout_predictions(vpms, val, list(range(min(d.heldout, len(val)))), d.latent_steps, d.seed)
     lat = latent_metrics(preds, x0)
 
     encoder = SentenceEncoder()

@@ -135,45 +135,6 @@ def _evaluate(cfg: DemoConfig, name: str, policy: Any, encoder: Any, out: Path) 
 # ---- held-out visual dynamics ----------------------------------------------------------------------------------
 
 
-@torch.no_grad()
-def heldout_predictions(
-    vpms: dict[str, Any], dataset: Any, n: int, num_steps: int, seed: int
-) -> tuple[dict[str, Tensor], Tensor]:
-    """ODE predictions (N, F, C, h, w) of every VPM from the SAME x_T on held-out windows 0..n−1, and the expert."""
-    from vampo.data.latents import collate_latents
-    from vampo.diffusion import karras_sigmas
-    from vampo.eval.video import sample_with_fixed_noise
-    from vampo.pipeline.pretrain_vpm import cond_from_batch
-
-    n = min(n, len(dataset))
-    if n < 1:
-        raise ValueError("the held-out latent cache is empty")
-    batch = collate_latents([dataset[i] for i in range(n)])
-    x0 = batch["latents"].float()  # (N, F, C, h, w)
-    preds = {}
-    for name, vpm in vpms.items():
-        c = vpm.cfg.cond
-        cond = cond_from_batch(batch, torch.device("cpu"))
-        sigmas = karras_sigmas(num_steps, c.sigma_min, c.sigma_max)
-        x_T = sigmas[0] * torch.randn(x0.shape, generator=torch.Generator().manual_seed(seed))
-        preds[name] = sample_with_fixed_noise(vpm, cond, sigmas, x_T)
-    return preds, x0
-
-
-def latent_metrics(preds: dict[str, Tensor], x0: Tensor) -> dict[str, dict[str, Any]]:
-    """Per-window latent L1 and cosine of the predicted future frames 1..F−1 (frame 0 is the condition)."""
-    from vampo.eval.video import latent_cos, latent_l1
-
-    fut = slice(1, None)
-    out = {}
-    copy = x0[:, :1].expand_as(x0)
-    for name, p in {**preds, "copy_first_frame": copy}.items():
-        l1, cos = latent_l1(p[:, fut], x0[:, fut]), latent_cos(p[:, fut], x0[:, fut])
-        out[name] = {"l1": float(l1.mean()), "cos": float(cos.mean()), "l1_per_sample": l1.tolist(),
-                     "cos_per_sample": cos.tolist()}  # fmt: skip
-    return out
-
-
 def _to_uint8(frames: Tensor) -> np.ndarray:
     """(F, 3, S, S) in [−1, 1] → (F, S, S, 3) uint8."""
     return ((frames.clamp(-1, 1) + 1) * 127.5).round().byte().permute(0, 2, 3, 1).numpy()
@@ -210,9 +171,11 @@ def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
     from vampo.data.latents import LatentDataset
     from vampo.data.text import SentenceEncoder
     from vampo.eval.protocol import paired_bootstrap_diff
+    from vampo.eval.video import latent_metrics
     from vampo.models.policy import VideoActionPolicy
     from vampo.models.vpm import VideoPredictionModel
     from vampo.pipeline.analyze import analyze_er
+    from vampo.pipeline.pretrain_vpm import heldout_predictions
 
     out = Path(out)
     if cfg.cpu_threads < 1:
@@ -246,8 +209,9 @@ def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
     }
 
     def visual() -> dict[str, Any]:
-        preds, x0 = heldout_predictions({"base": base.vpm, "post_vpm": post_vpm}, LatentDataset(cache[1]),
-                                        cfg.heldout, cfg.latent_steps, cfg.seed)  # fmt: skip
+        val = LatentDataset(cache[1])
+        idx = list(range(min(cfg.heldout, len(val))))
+        preds, x0 = heldout_predictions({"base": base.vpm, "post_vpm": post_vpm}, val, idx, cfg.latent_steps, cfg.seed)
         m = latent_metrics(preds, x0)
         m["l1_change"] = paired_bootstrap_diff(m["base"]["l1_per_sample"], m["post_vpm"]["l1_per_sample"])
         m["cos_change"] = paired_bootstrap_diff(m["base"]["cos_per_sample"], m["post_vpm"]["cos_per_sample"])

@@ -18,7 +18,8 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from vampo.diffusion import denoising_loss, hybrid_sample, karras_sigmas
+from vampo.diffusion import denoising_loss, karras_sigmas
+from vampo.eval.video import latent_metrics, sample_with_fixed_noise
 from vampo.models.presets import vpm_preset
 from vampo.models.text import build_text_encoder
 from vampo.models.training import LoopConfig, pick_device, sample_indices, train_loop
@@ -101,6 +102,35 @@ def _batch(ds: Dataset, idx: list[int]) -> dict[str, Tensor]:
 
 
 @torch.no_grad()
+def heldout_predictions(
+    vpms: dict[str, VideoPredictionModel],
+    ds: Dataset,
+    indices: list[int],
+    num_steps: int = 0,
+    seed: int = 0,
+    text_encoder: Any = None,
+) -> tuple[dict[str, Tensor], Tensor]:
+    """ODE predictions (N, F, C, h, w) of every VPM from the SAME x_T on held-out windows, and the expert clips.
+
+    `num_steps` 0 uses each VPM's own schedule, else a Karras schedule of that many steps over its σ range.
+    """
+    if not indices:
+        raise ValueError("no held-out windows given")
+    batch = _batch(ds, indices)
+    preds = {}
+    for name, vpm in vpms.items():
+        device = next(vpm.parameters()).device
+        x0 = batch["latents"].float().to(device)  # (N, F, C, h, w)
+        cond = cond_from_batch(batch, device, text_encoder)
+        c = vpm.cfg.cond
+        sigmas = karras_sigmas(num_steps, c.sigma_min, c.sigma_max, device=device) if num_steps else vpm.sigmas(device)
+        x_T = sigmas[0] * torch.randn(
+            x0.shape, generator=torch.Generator(device=device).manual_seed(seed), device=device
+        )
+        preds[name] = sample_with_fixed_noise(vpm, cond, sigmas, x_T).cpu()
+    return preds, batch["latents"].float()
+
+
 def heldout_l1(
     vpm: VideoPredictionModel,
     ds: Dataset,
@@ -112,23 +142,9 @@ def heldout_l1(
     """Latent L1 of ODE samples vs the expert clip, and of the copy-first-frame baseline, on held-out windows."""
     if not indices:
         return {}
-    device = next(vpm.parameters()).device
-    batch = _batch(ds, indices)
-    x0 = batch["latents"].to(device)  # (B, F, C, h, w)
-    cond = cond_from_batch(batch, device, text_encoder)
-    g = torch.Generator(device=device).manual_seed(seed)
-    sigmas = vpm.sigmas(device)
-    if num_steps:
-        c = vpm.cfg.cond
-        sigmas = karras_sigmas(num_steps, c.sigma_min, c.sigma_max, device=device)
-    x = sigmas[0] * torch.randn(x0.shape, generator=g, device=device)
-    pred = hybrid_sample(vpm, x, sigmas, cond, stochastic_steps=0).sample
-    copy = x0[:, :1].expand_as(x0)
-    future = slice(1, None)  # frame 0 is the conditioning frame itself
-    return {
-        "heldout_l1": float((pred[:, future] - x0[:, future]).abs().mean()),
-        "heldout_l1_copy_first": float((copy[:, future] - x0[:, future]).abs().mean()),
-    }
+    preds, x0 = heldout_predictions({"vpm": vpm}, ds, indices, num_steps, seed, text_encoder)
+    m = latent_metrics(preds, x0)
+    return {"heldout_l1": m["vpm"]["l1"], "heldout_l1_copy_first": m["copy_first_frame"]["l1"]}
 
 
 def pretrain_vpm(cfg: PretrainVPMConfig, out: str | Path, resume: bool = False, dataset: Dataset | None = None):
