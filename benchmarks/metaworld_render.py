@@ -26,14 +26,19 @@ from vampo.envs.metaworld.env import MetaWorldVecEnv  # noqa: E402
 from vampo.envs.metaworld.experts import MetaWorldExpert  # noqa: E402
 
 
+def _fps(render, frames: int) -> float:
+    """Frames per second of `render()` after one warm-up call (the GL context and the model's textures)."""
+    render()
+    t0 = time.perf_counter()
+    for _ in range(frames):
+        render()
+    return frames / (time.perf_counter() - t0)
+
+
 def ours_fps(task: str, frames: int, size: int) -> float:
     env = MetaWorldVecEnv([task], image_size=size, images=False)
     env.reset(seeds=[0])
-    env.render()  # warm-up: the GL context and the model's textures
-    t0 = time.perf_counter()
-    for _ in range(frames):
-        env.render()
-    fps = frames / (time.perf_counter() - t0)
+    fps = _fps(env.render, frames)
     env.close()
     return fps
 
@@ -47,11 +52,7 @@ def gym_fps(task: str, frames: int, size: int) -> float:
         env = gym.make("Meta-World/MT1", env_name=task, render_mode="rgb_array", camera_name="corner",
                        width=size, height=size)  # fmt: skip
         env.reset(seed=0)
-        env.render()
-        t0 = time.perf_counter()
-        for _ in range(frames):
-            env.render()
-        fps = frames / (time.perf_counter() - t0)
+        fps = _fps(env.render, frames)
         env.close()
     return fps
 

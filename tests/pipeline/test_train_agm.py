@@ -15,7 +15,8 @@ from vampo.pipeline.train_agm import TrainAGMConfig, train_agm
 from vampo.runlog import read_metrics
 
 
-def test_train_agm_and_resume(tmp_path):
+def _vpm_and_cache(tmp_path, n: int) -> VideoPredictionModel:
+    """A seeded tiny VPM saved to tmp_path/vpm and a latent cache of `n` synthetic windows in tmp_path/c."""
     torch.manual_seed(0)
     vpm = VideoPredictionModel.from_config(TINY_VPM).eval()
     vpm.save_pretrained(tmp_path / "vpm")
@@ -24,7 +25,12 @@ def test_train_agm_and_resume(tmp_path):
     def enc(frames):
         return encode_video(vpm.vae, frames_to_tensor(frames, 64))
 
-    encode_windows(SyntheticWindows(n=8, num_frames=2, size=64), enc, tmp_path / "c", shard_size=8)
+    encode_windows(SyntheticWindows(n=n, num_frames=2, size=64), enc, tmp_path / "c", shard_size=8)
+    return vpm
+
+
+def test_train_agm_and_resume(tmp_path):
+    vpm = _vpm_and_cache(tmp_path, 8)
     frozen = {k: v.clone() for k, v in vpm.unet.state_dict().items()}
 
     def cfg(steps):
@@ -49,15 +55,7 @@ def test_feature_cache_matches_the_vpm_and_init_copies_the_heads(tmp_path):
     from vampo.data.latents import LatentDataset
     from vampo.pipeline.train_agm import _inputs, extract_features
 
-    torch.manual_seed(0)
-    vpm = VideoPredictionModel.from_config(TINY_VPM).eval()
-    vpm.save_pretrained(tmp_path / "vpm")
-
-    @torch.no_grad()
-    def enc(frames):
-        return encode_video(vpm.vae, frames_to_tensor(frames, 64))
-
-    encode_windows(SyntheticWindows(n=6, num_frames=2, size=64), enc, tmp_path / "c", shard_size=8)
+    vpm = _vpm_and_cache(tmp_path, 6)
     ds = LatentDataset(tmp_path / "c")
     policy = VideoActionPolicy(vpm, TINY_POLICY)
     cache = extract_features(policy, ds, 5, batch_size=3, seed=7, progress=False)
