@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -45,10 +44,12 @@ def test_demo_smoke_report(smoke_run):
 
 def test_demo_rerun_skips_finished_stages(smoke_run):
     out, report = smoke_run
-    t = time.time()
+    done = [out / "post_train" / "summary.json", out / "agm" / "policy" / "vampo_policy.json", out / "er" / "er.json"]
+    done += sorted((out / "eval").glob("*/results.json"))
+    stamps = {p: p.stat().st_mtime_ns for p in done}
     again = demo(load_config(DemoConfig, "smoke", stage="demo"), out)
-    assert again["rows"] == report["rows"]
-    assert time.time() - t < 0.6 * report["wall_s"] + 5
+    assert again["rows"] == report["rows"] and again["resumed"]
+    assert {p: p.stat().st_mtime_ns for p in done} == stamps  # no finished stage ran again
 
 
 def test_ablate_smoke_reuses_the_demo_data(smoke_run):
