@@ -19,8 +19,9 @@ def test_projected_jacobian_matches_finite_differences(policy):
     c, h, w = TINY_VPM.unet.out_channels, TINY_VPM.unet.sample_size, TINY_VPM.unet.sample_size
     first = [torch.randn(1, c, h, w, generator=g) for _ in TINY_POLICY.cameras]
     tokens, goal = policy.text(torch.randn(1, 384, generator=g))
+    robot = torch.randn(1, 15, generator=g)
     p = 4
-    (jac,) = policy_jacobians(policy, first, tokens, goal, projection_dim=p, seed=0)
+    (jac,) = policy_jacobians(policy, first, tokens, goal, projection_dim=p, seed=0, proprio=robot)
     d_a = TINY_POLICY.agm.chunk * TINY_POLICY.agm.action_dim
     assert jac.shape == (d_a, p)
 
@@ -30,7 +31,7 @@ def test_projected_jacobian_matches_finite_differences(policy):
 
     def a(v):
         with torch.no_grad():
-            cond = policy.agm_cond(v, goal)
+            cond = policy.agm_cond(v, goal, robot)
             return policy.agm.sample(cond, torch.Generator().manual_seed(10_000)).flatten()
 
     # P's columns are unit vectors over ~4e5 feature dims, so a per-element step of eps/630 ≈ 0.016 is small

@@ -17,6 +17,7 @@ def _obs(n=3, seed=0):
     return {
         "rgb_static": rng.integers(0, 256, (n, 200, 200, 3), dtype=np.uint8),
         "rgb_gripper": rng.integers(0, 256, (n, 84, 84, 3), dtype=np.uint8),
+        "robot_obs": rng.standard_normal((n, 15)),
     }
 
 
@@ -89,13 +90,16 @@ def test_predict_actions_batched(tiny_policy):
     assert a.shape == (3, 10, 7) and torch.equal(a, b)
     assert a.abs().max() <= 1 and set(a[..., -1].unique().tolist()) <= {-1.0, 1.0}
     with pytest.raises(ValueError, match="rgb_gripper"):
-        tiny_policy.predict_actions({"rgb_static": _obs(3)["rgb_static"]}, lang)
+        tiny_policy.predict_actions({k: v for k, v in _obs(3).items() if k != "rgb_gripper"}, lang)
+    with pytest.raises(ValueError, match="robot_obs"):  # the tiny head reads proprioception
+        tiny_policy.predict_actions({k: v for k, v in _obs(3).items() if k != "robot_obs"}, lang)
 
 
 def test_policy_loss_backward_reaches_only_the_heads(tiny_policy):
     first = [torch.randn(2, 4, 16, 16), torch.randn(2, 4, 16, 16)]
     tokens, goal = tiny_policy.text(torch.randn(2, 384))
-    loss = tiny_policy.loss(first, tokens, goal, torch.rand(2, 10, 7) * 2 - 1, torch.Generator().manual_seed(0))
+    loss = tiny_policy.loss(first, tokens, goal, torch.rand(2, 10, 7) * 2 - 1, torch.Generator().manual_seed(0),
+                            proprio=torch.randn(2, 15))  # fmt: skip
     loss.backward()
     assert all(p.grad is not None for p in tiny_policy.trainable_parameters())
     assert all(p.grad is None for p in tiny_policy.vpm.unet.parameters())
@@ -103,6 +107,7 @@ def test_policy_loss_backward_reaches_only_the_heads(tiny_policy):
 
 
 def test_policy_save_load_bit_identical(tmp_path, tiny_policy):
+    tiny_policy.agm.set_proprio_stats(torch.randn(50, 15) * 3 + 1)  # the standardisation is saved with the weights
     tiny_policy.save_pretrained(tmp_path / "policy")
     back = VideoActionPolicy.from_pretrained(tmp_path / "policy", expected=TINY_POLICY)
     lang = torch.randn(2, 384)

@@ -52,10 +52,13 @@ def test_vpp_shapes_on_meta():
 
 def _agm_cond(b=2, cfg=TINY_POLICY.agm, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return {
+    cond = {
         "tokens": torch.randn(b, cfg.num_obs_tokens, cfg.dim, generator=g),
         "goal": torch.randn(b, cfg.goal_dim, generator=g),
     }
+    if cfg.proprio_dim:
+        cond["proprio"] = torch.randn(b, cfg.proprio_dim, generator=g)
+    return cond
 
 
 def test_agm_forward_backward_and_edm_scaling():
@@ -96,3 +99,27 @@ def test_agm_cond_errors_name_the_key():
         agm(torch.zeros(1, 10, 7), 1.0, {"tokens": torch.zeros(1, 32, 64)})
     with pytest.raises(ValueError, match="tokens"):
         agm(torch.zeros(1, 10, 7), 1.0, {"tokens": torch.zeros(1, 31, 64), "goal": torch.zeros(1, 384)})
+    with pytest.raises(ValueError, match="'proprio'"):
+        agm(torch.zeros(1, 10, 7), 1.0, {"tokens": torch.zeros(1, 32, 64), "goal": torch.zeros(1, 384)})
+    with pytest.raises(ValueError, match=r"proprio.*\(1, 15\)"):
+        agm(torch.zeros(1, 10, 7), 1.0, {"tokens": torch.zeros(1, 32, 64), "goal": torch.zeros(1, 384),
+                                         "proprio": torch.zeros(1, 7)})  # fmt: skip
+
+
+def test_proprio_is_standardised_by_the_stored_statistics():
+    torch.manual_seed(0)
+    agm = ActionGenerationModel(TINY_POLICY.agm).eval()
+    robot = torch.randn(200, 15, dtype=torch.float64) * torch.linspace(0.1, 5, 15) + 3
+    robot[:, 3] = 0.0  # a constant dimension (MetaWorld's euler) gets the floor std, not a division by 0
+    agm.set_proprio_stats(robot)
+    torch.testing.assert_close(agm.net.proprio_mean, robot.mean(0).float())
+    assert agm.net.proprio_std[3] == pytest.approx(1e-2) and agm.net.proprio_std[14] > 4
+    cond = _agm_cond(2)
+    z = agm.net._proprio(cond, 2)
+    torch.testing.assert_close(z, (cond["proprio"] - agm.net.proprio_mean) / agm.net.proprio_std)
+    # The proprioception token changes the context (and so the actions).
+    ctx = agm.net.encode(cond)
+    assert ctx.shape == (2, 1 + 1 + TINY_POLICY.agm.num_obs_tokens, TINY_POLICY.agm.dim)
+    assert not torch.allclose(ctx, agm.net.encode({**cond, "proprio": cond["proprio"] + 1}))
+    no_proprio = ActionGenerationModel(AGMConfig(num_obs_tokens=32))  # VPP's head: vision and language only
+    assert not hasattr(no_proprio.net, "proprio_proj") and "proprio_mean" not in no_proprio.state_dict()

@@ -85,11 +85,13 @@ def test_same_seed_same_er_another_seed_differs(two_copies, policy, tmp_path):
     assert other["a"]["per_state_er"] != res["a"]["per_state_er"]
 
 
-def _latent_cache(path, n: int, gripper: bool = True):
+def _latent_cache(path, n: int, gripper: bool = True, robot: bool = True):
     g = torch.Generator().manual_seed(0)
     c, s = TINY_VPM.unet.out_channels, TINY_VPM.unet.sample_size
     items = {"latents": torch.randn(n, 2, c, s, s, generator=g), "lang_emb": torch.randn(n, 384, generator=g),
              "actions": torch.zeros(n, 2, 7)}  # fmt: skip
+    if robot:
+        items["robot_obs"] = torch.randn(n, 15, generator=g)
     if gripper:
         items["latents_gripper"] = torch.randn(n, 2, c, s, s, generator=g)
     path.mkdir()
@@ -105,6 +107,9 @@ def test_states_from_a_latent_cache(policy, tmp_path):
     bad = _latent_cache(tmp_path / "no_gripper", 3, gripper=False)
     with pytest.raises(ValueError, match="latents_gripper"):
         analyze_er(replace(CFG, latents=str(bad)), tmp_path / "bad", {"a": policy}, progress=False)
+    blind = _latent_cache(tmp_path / "no_robot", 3, robot=False)  # the shipped AGM reads proprioception
+    with pytest.raises(ValueError, match="robot_obs"):
+        analyze_er(replace(CFG, latents=str(blind)), tmp_path / "blind", {"a": policy}, progress=False)
 
 
 @pytest.fixture

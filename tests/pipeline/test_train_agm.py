@@ -62,15 +62,19 @@ def test_feature_cache_matches_the_vpm_and_init_copies_the_heads(tmp_path):
     assert cache.tokens.shape[0] == cache.goal.shape[0] == cache.actions.shape[0] == 5
     assert cache.tokens.dtype == torch.float16
     # Batch 2 of the cache (windows 3, 4) is the VPM's first step with generator seed (7, start index 3).
-    first, tokens, goal, actions = _inputs(policy, [ds[3], ds[4]], torch.device("cpu"))
+    first, tokens, goal, actions, proprio = _inputs(policy, [ds[3], ds[4]], torch.device("cpu"))
     want = policy.features(first, tokens, torch.Generator().manual_seed(7 * 1_000_003 + 3))
     torch.testing.assert_close(cache.tokens[3:].float(), want, rtol=1e-2, atol=1e-3)
     torch.testing.assert_close(cache.actions[3:], actions)
+    torch.testing.assert_close(cache.proprio[3:], proprio)  # robot_obs of the same windows
 
     loop = dict(batch_size=2, log_every=1, checkpoint_every=1, device="cpu", tensorboard=False, threads=1)
     base = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2,
                           loop=LoopConfig(steps=2, **loop))  # fmt: skip
     train_agm(base, tmp_path / "a", progress=False)
+    fresh = VideoActionPolicy.from_pretrained(tmp_path / "a" / "policy").agm.net
+    robot = torch.stack([ds[j]["robot_obs"].double() for j in range(4)])  # the 4 training windows (2 held out)
+    torch.testing.assert_close(fresh.proprio_mean, robot.mean(0).float())  # a fresh head standardises by its data
     # lr 0: the run's heads are exactly those of the policy it was started from.
     again = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, max_windows=3,
                            init=str(tmp_path / "a" / "policy"), loop=LoopConfig(steps=1, lr=0.0, **loop))  # fmt: skip

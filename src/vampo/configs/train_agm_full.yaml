@@ -2,11 +2,11 @@
 policy: tiny
 heldout: 32
 loop:
-  steps: 1500
+  steps: 3000  # the shipped AGM (proprioception token; still improving at 1500)
   batch_size: 16
   lr: 3.0e-4
   weight_decay: 0.01
   warmup_steps: 20
   threads: 1  # 1 torch thread is fastest on a busy 2-core machine
   log_every: 25
-  checkpoint_every: 250
+  checkpoint_every: 500

@@ -226,6 +226,8 @@ class PolicyController:
     def act(self, obs, state, mask):
         idx = np.flatnonzero(mask)
         batch = {cam: obs[cam][idx] for cam in self.cameras}
+        if "robot_obs" in obs:  # proprioception, for heads that read it
+            batch["robot_obs"] = np.asarray(obs["robot_obs"])[idx]
         chunk = self.policy.predict_actions(batch, self.lang[idx], self.generator)  # (b, K, 7)
         chunk = chunk.detach().cpu().numpy() if isinstance(chunk, torch.Tensor) else np.asarray(chunk)
         out = np.zeros((mask.shape[0], chunk.shape[1], 7), np.float32)

@@ -26,10 +26,12 @@ def policy_jacobians(
     projection_dim: int | None = 64,
     seed: int = 0,
     progress: Callable[[Iterable[int]], Iterable[int]] | None = None,
+    proprio: Tensor | None = None,
 ) -> list[Tensor]:
     """One Jacobian per state b of the batch: (K·7, p) (or (K·7, d_v) without projection).
 
-    `progress` wraps the loop over states (e.g. a tqdm bar); it does not change the result.
+    `progress` wraps the loop over states (e.g. a tqdm bar); it does not change the result. `proprio` (B, 15) is
+    the robot state for AGMs that read it (held fixed: J is taken with respect to the visual features only).
     """
     b = first_latents[0].shape[0]
     out = []
@@ -38,7 +40,7 @@ def policy_jacobians(
                                 torch.Generator().manual_seed(seed + i)).float()  # (1, F, N, C)  # fmt: skip
 
         def fn(v: Tensor, i: int = i) -> Tensor:
-            cond = policy.agm_cond(v, goal[i : i + 1])
+            cond = policy.agm_cond(v, goal[i : i + 1], None if proprio is None else proprio[i : i + 1])
             g = torch.Generator().manual_seed(10_000 + seed + i)  # the same AGM noise on every call
             return policy.agm.sample(cond, g, differentiable=True)  # (1, K, 7)
 

@@ -1,6 +1,6 @@
 """The action generation model: an MDT-style diffusion transformer over action chunks, EDM σ_data = 0.5.
 
-    encoder: [goal ‖ Video Former tokens] (B, 1 + F·L, D) → context          (vpp: 225 × 384, 4 layers)
+    encoder: [goal ‖ (proprio) ‖ Video Former tokens] (B, 1 (+1) + F·L, D) → context  (vpp: 225 × 384, 4 layers)
     decoder: [σ token ‖ c_in·a_σ tokens] (B, 1 + K, D), self-attn + cross-attn to context → F_θ (B, K, 7)
     D_θ(a; σ) = c_skip·a + c_out·F_θ   (EDM Table 1, σ_data 0.5)
 
@@ -17,18 +17,24 @@ from vampo.diffusion import EDMDenoiser, Preconditioning, denoising_loss, euler_
 from vampo.models.layers import Block, fourier_embedding
 from vampo.models.presets import AGMConfig, init_weights
 
-AGM_COND_KEYS = ("tokens", "goal")
+AGM_COND_KEYS = ("tokens", "goal")  # + "proprio" (B, proprio_dim) raw robot_obs when cfg.proprio_dim > 0
 
 
 class ActionTransformer(nn.Module):
-    """F_θ(c_in·a, c_noise, cond) with cond = {"tokens": (B, N, D), "goal": (B, D_goal)} → (B, K, action_dim)."""
+    """F_θ(c_in·a, c_noise, cond) with cond = {"tokens": (B, N, D), "goal": (B, D_goal)[, "proprio": (B, P)]}."""
 
     def __init__(self, cfg: AGMConfig):
         super().__init__()
         self.cfg = cfg
         d = cfg.dim
         self.goal_proj = nn.Linear(cfg.goal_dim, d)
-        self.obs_pos_emb = nn.Parameter(torch.zeros(1, 1 + cfg.num_obs_tokens, d))  # (1, 1 + N, D)
+        n_ctx = 1 + (cfg.proprio_dim > 0) + cfg.num_obs_tokens
+        if cfg.proprio_dim > 0:
+            self.proprio_proj = nn.Linear(cfg.proprio_dim, d)
+            # Standardisation of robot_obs; set from the training data (`set_proprio_stats`), saved with the weights.
+            self.register_buffer("proprio_mean", torch.zeros(cfg.proprio_dim))
+            self.register_buffer("proprio_std", torch.ones(cfg.proprio_dim))
+        self.obs_pos_emb = nn.Parameter(torch.zeros(1, n_ctx, d))  # (1, 1 [+ 1] + N, D)
         self.encoder = nn.ModuleList(
             Block(d, cfg.heads, ff_mult=cfg.ff_mult, dropout=cfg.dropout) for _ in range(cfg.encoder_layers)
         )
@@ -55,10 +61,22 @@ class ActionTransformer(nn.Module):
             raise ValueError(f"AGM cond['tokens'] must be (B, {n}, {d}), got {tuple(tokens.shape)}")
         if goal.shape != (tokens.shape[0], self.cfg.goal_dim):
             raise ValueError(f"AGM cond['goal'] must be (B, {self.cfg.goal_dim}), got {tuple(goal.shape)}")
-        h = torch.cat([self.goal_proj(goal)[:, None], tokens], dim=1) + self.obs_pos_emb  # (B, 1 + N, D)
+        ctx = [self.goal_proj(goal)[:, None]]  # (B, 1, D)
+        if self.cfg.proprio_dim > 0:
+            ctx.append(self.proprio_proj(self._proprio(cond, tokens.shape[0]))[:, None])  # (B, 1, D)
+        h = torch.cat([*ctx, tokens], dim=1) + self.obs_pos_emb  # (B, 1 [+ 1] + N, D)
         for blk in self.encoder:
             h = blk(h)
         return self.enc_norm(h)
+
+    def _proprio(self, cond: dict[str, Tensor], b: int) -> Tensor:
+        p = self.cfg.proprio_dim
+        if "proprio" not in cond:
+            raise ValueError(f"AGM cond is missing key 'proprio' (robot_obs (B, {p})): this head has proprio_dim={p}")
+        x = cond["proprio"]
+        if x.shape != (b, p):
+            raise ValueError(f"AGM cond['proprio'] must be (B, {p}) = ({b}, {p}), got {tuple(x.shape)}")
+        return (x.to(self.proprio_mean.dtype) - self.proprio_mean) / self.proprio_std
 
     def forward(self, x_in: Tensor, c_noise: Tensor, cond: dict[str, Tensor]) -> Tensor:
         context = cond["context"] if "context" in cond else self.encode(cond)
@@ -77,6 +95,15 @@ class ActionGenerationModel(EDMDenoiser):
             ActionTransformer(cfg), Preconditioning("edm", sigma_data=cfg.sigma_data, p_mean=-1.2, p_std=1.2)
         )
         self.cfg = cfg
+
+    @torch.no_grad()
+    def set_proprio_stats(self, robot_obs: Tensor, min_std: float = 1e-2) -> None:
+        """Standardise proprioception by the mean/std of training `robot_obs` (N, P); constant dims get `min_std`."""
+        if self.cfg.proprio_dim <= 0:
+            return
+        x = robot_obs.double().reshape(-1, self.cfg.proprio_dim)
+        self.net.proprio_mean.copy_(x.mean(0))
+        self.net.proprio_std.copy_(x.std(0, unbiased=False).clamp_min(min_std))
 
     def sigmas(self, device: torch.device | str | None = None) -> Tensor:
         """Karras schedule of `num_steps` σ in [σ_min, σ_max] then 0 (11 entries for the paper's 10 steps)."""

@@ -117,9 +117,20 @@ class VideoActionPolicy(nn.Module):
         with torch.no_grad():
             return camera_tokens(self.vpm, first_latents, text_tokens, generator, self.cfg.video_former.num_frames)
 
-    def agm_cond(self, feature_tokens: Tensor, goal: Tensor) -> dict[str, Tensor]:
-        """{"tokens": Video Former output (B, F·L, D), "goal": (B, D_goal)} for the AGM."""
-        return {"tokens": self.video_former(feature_tokens.float()), "goal": goal.float()}
+    @property
+    def uses_proprio(self) -> bool:
+        """The AGM also reads `robot_obs` (B, 15) (tiny preset; VPP's head does not)."""
+        return self.cfg.agm.proprio_dim > 0
+
+    def agm_cond(self, feature_tokens: Tensor, goal: Tensor, proprio: Tensor | None = None) -> dict[str, Tensor]:
+        """{"tokens": Video Former output (B, F·L, D), "goal": (B, D_goal)[, "proprio": (B, 15)]} for the AGM."""
+        cond = {"tokens": self.video_former(feature_tokens.float()), "goal": goal.float()}
+        if self.uses_proprio:
+            if proprio is None:
+                raise ValueError(f"this policy's AGM reads proprioception (proprio_dim={self.cfg.agm.proprio_dim}): "
+                                 "pass robot_obs")  # fmt: skip
+            cond["proprio"] = torch.as_tensor(proprio).to(self._device(), torch.float32)
+        return cond
 
     def loss(
         self,
@@ -129,23 +140,33 @@ class VideoActionPolicy(nn.Module):
         actions: Tensor,
         generator: torch.Generator | None = None,
         feature_tokens: Tensor | None = None,
+        proprio: Tensor | None = None,
     ) -> Tensor:
         """L_action on first-step features (computed here unless given); gradients reach Video Former + AGM."""
         if feature_tokens is None:
             feature_tokens = self.features(first_latents, text_tokens, generator)
-        return self.agm.loss(actions, self.agm_cond(feature_tokens, goal), generator)
+        return self.agm.loss(actions, self.agm_cond(feature_tokens, goal, proprio), generator)
 
     @torch.no_grad()
     def predict_actions(
         self, obs_batch: dict[str, Any], lang_emb_batch: Any, generator: torch.Generator | None = None
     ) -> Tensor:
-        """Action chunks (B, K, 7) in [−1, 1] for B environments at once (gripper snapped to ±1)."""
+        """Action chunks (B, K, 7) in [−1, 1] for B environments at once (gripper snapped to ±1).
+
+        `obs_batch` holds uint8 (B, H, W, 3) per camera, and `robot_obs` (B, 15) when the AGM reads proprioception.
+        """
+        proprio = None
+        if self.uses_proprio:
+            if "robot_obs" not in obs_batch:
+                raise ValueError(f"observation batch is missing 'robot_obs' (has {sorted(obs_batch)}); this policy's "
+                                 "AGM reads proprioception")  # fmt: skip
+            proprio = torch.as_tensor(np.asarray(obs_batch["robot_obs"], dtype=np.float32))
         first = self.encode_observation(obs_batch)
         tokens, goal = self.text(lang_emb_batch)
         if tokens.shape[0] != first[0].shape[0]:
             raise ValueError(f"{first[0].shape[0]} observations but {tokens.shape[0]} instructions")
         feats = self.features(first, tokens, generator)
-        actions = self.agm.sample(self.agm_cond(feats, goal), generator)  # (B, K, 7)
+        actions = self.agm.sample(self.agm_cond(feats, goal, proprio), generator)  # (B, K, 7)
         if self.cfg.binarize_gripper:
             actions[..., -1] = torch.where(actions[..., -1] >= 0, 1.0, -1.0)
         return actions

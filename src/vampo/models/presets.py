@@ -205,6 +205,10 @@ class AGMConfig:
     num_obs_tokens: int = 32
     # Width of the goal (instruction) vector (MiniLM 384; CLIP projection 512).
     goal_dim: int = 384
+    # Proprioception (`robot_obs`, 15) as one more encoder token, standardised by statistics stored with the
+    # weights; 0 = none (VPP: vision and language only). The tiny head needs it: on the built-in benchmark's
+    # held-out windows it cuts the action MSE of a 1500-step head from 0.31 to 0.17 (benchmarks/agm_proprio.py).
+    proprio_dim: int = 0
     # Action chunk K × action_dim (paper: 10 × 7).
     chunk: int = 10
     action_dim: int = 7
@@ -283,7 +287,7 @@ SVD_VPM = VPMConfig(
 
 TINY_POLICY = PolicyConfig(
     video_former=VideoFormerConfig(input_dim=TINY_VPM.feature_dim, num_frames=TINY_VPM.unet.num_frames),
-    agm=AGMConfig(num_obs_tokens=TINY_VPM.unet.num_frames * VideoFormerConfig().num_latents),
+    agm=AGMConfig(num_obs_tokens=TINY_VPM.unet.num_frames * VideoFormerConfig().num_latents, proprio_dim=15),
 )
 
 VPP_POLICY = PolicyConfig(

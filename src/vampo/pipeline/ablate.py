@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -60,10 +60,10 @@ def ablate(cfg: AblateConfig, out: str | Path) -> dict[str, Any]:
     from vampo.pipeline.demo import (
         _base_dir,
         _data,
-        _encode,
         _evaluate,
         _paired_chains,
-        _post_train,
+        encode_stage,
+        post_train_stage,
     )
     from vampo.pipeline.pretrain_vpm import heldout_predictions
     from vampo.runlog import RunLog
@@ -81,11 +81,11 @@ def ablate(cfg: AblateConfig, out: str | Path) -> dict[str, Any]:
                  for name, ov in cfg.variants.items()}  # fmt: skip
     base_dir = _base_dir(d.base)
     data = _data(d, out)
-    cache = _encode(d, data, base_dir / "vpm", out)
+    cache = encode_stage(d, data, base_dir / "vpm", out)
     vpm_dirs = {}
     for i, (name, pt) in enumerate(post_cfgs.items()):
         t = time.time()
-        vpm_dirs[name] = _post_train(replace(d, post_train=pt), base_dir / "vpm", cache, out / "variants" / name)
+        vpm_dirs[name] = post_train_stage(pt, base_dir / "vpm", cache, out / "variants" / name / "post_train")
         runlog.log(i + 1, stage=f"post_train_{name}", wall_s=round(time.time() - t, 1))
 
     base = VideoActionPolicy.from_pretrained(base_dir).eval()

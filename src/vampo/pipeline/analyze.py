@@ -77,6 +77,7 @@ class ERStates:
     frames: dict[str, np.ndarray] | None = None  # camera → uint8 (N, H, W, 3) first observations (env source)
     latents: dict[str, Tensor] | None = None  # camera → (N, C, h, w) scaled first-frame latents (cache source)
     lang_emb: Tensor | None = None  # (N, 384) sentence embeddings of `instructions` (MiniLM-conditioned policies)
+    robot_obs: Tensor | None = None  # (N, 15) proprioception at each state (for AGMs that read it)
 
     def __len__(self) -> int:
         return len(self.instructions)
@@ -129,7 +130,8 @@ def env_states(cfg: AnalyzeERConfig) -> ERStates:
     states = {k: np.stack([np.asarray(st[k]) for _, st, _ in seqs]) for k in ("robot_obs", "scene_obs")}
     obs = env.reset(states=states)
     frames = {k: v for k, v in obs.items() if k not in ("robot_obs", "scene_obs")}  # camera → (N, H, W, 3) uint8
-    return ERStates([instructions(chain[0], "eval")[0] for _, _, chain in seqs], frames=frames)
+    robot = torch.as_tensor(np.asarray(obs["robot_obs"]), dtype=torch.float32)  # (N, 15)
+    return ERStates([instructions(chain[0], "eval")[0] for _, _, chain in seqs], frames=frames, robot_obs=robot)
 
 
 def latent_states(cfg: AnalyzeERConfig) -> ERStates:
@@ -144,11 +146,13 @@ def latent_states(cfg: AnalyzeERConfig) -> ERStates:
     b = collate_latents([ds[int(i)] for i in idx])
     latents = {cam: b[key][:, 0].float() for cam, key in CAMERA_LATENT_KEYS.items() if key in b}  # (N, C, h, w)
     lang = list(b["lang"]) if "lang" in b else [""] * n
-    return ERStates(lang, latents=latents, lang_emb=b["lang_emb"].float())
+    robot = b["robot_obs"].float() if "robot_obs" in b else None  # (N, 15)
+    return ERStates(lang, latents=latents, lang_emb=b["lang_emb"].float(), robot_obs=robot)
 
 
-def policy_inputs(policy: VideoActionPolicy, states: ERStates) -> tuple[list[Tensor], Tensor, Tensor]:
-    """(first-frame latents per camera (N, C, h, w), text tokens (N, L, D), goal (N, D_goal)) for `policy`."""
+def policy_inputs(policy: VideoActionPolicy, states: ERStates) -> tuple[list[Tensor], Tensor, Tensor, Tensor | None]:
+    """(first-frame latents per camera (N, C, h, w), text tokens (N, L, D), goal (N, D_goal), robot_obs (N, 15)
+    or None when the policy's AGM does not read it) for `policy`."""
     if states.frames is not None:
         first = policy.encode_observation(states.frames)
     else:
@@ -164,7 +168,12 @@ def policy_inputs(policy: VideoActionPolicy, states: ERStates) -> tuple[list[Ten
         if states.lang_emb is None:
             raise ValueError("the states have no sentence embeddings for a MiniLM-conditioned policy")
         tokens, goal = policy.text(states.lang_emb)
-    return first, tokens, goal
+    proprio = None
+    if policy.uses_proprio:
+        if states.robot_obs is None:
+            raise ValueError("the states have no robot_obs, which this policy's AGM reads (re-encode the cache)")
+        proprio = states.robot_obs
+    return first, tokens, goal, proprio
 
 
 def plot_spectrum(results: dict[str, dict[str, Any]], path: Path) -> None:
@@ -235,9 +244,10 @@ def analyze_er(
         results: dict[str, dict[str, Any]] = {}
         for step, (name, policy) in enumerate(policies.items()):
             t0 = time.time()
-            first, tokens, goal = policy_inputs(policy, states)
+            first, tokens, goal, proprio = policy_inputs(policy, states)
             bar = None if not progress else (lambda it, name=name: tqdm(it, desc=f"ER {name}", leave=False))
-            jacs = policy_jacobians(policy, first, tokens, goal, cfg.projection_dim, cfg.policy_seed, progress=bar)
+            jacs = policy_jacobians(policy, first, tokens, goal, cfg.projection_dim, cfg.policy_seed, progress=bar,
+                                    proprio=proprio)  # fmt: skip
             rep = coupling_report(jacs)
             results[name] = {
                 "avg_er": rep["avg_er"],

@@ -78,11 +78,7 @@ class DemoConfig:
 
 def _data(cfg: DemoConfig, out: Path) -> Path:
     if cfg.data is not None:
-        root = Path(cfg.data)
-        for split in ("training", "validation"):
-            if not (root / split / "ep_start_end_ids.npy").is_file():
-                raise FileNotFoundError(f"demo config key 'data': {root / split} is not a CALVIN-layout split")
-        return root
+        return given_data(cfg.data)
     from vampo.data.generate import generate_split
 
     root = out / "data"
@@ -93,7 +89,17 @@ def _data(cfg: DemoConfig, out: Path) -> Path:
     return root
 
 
-def _encode(cfg: DemoConfig, data: Path, vae: Path, out: Path) -> tuple[Path, Path]:
+def given_data(data: str) -> Path:
+    """The `data` root a user gave, checked: it must hold CALVIN-layout training/ and validation/ splits."""
+    root = Path(data)
+    for split in ("training", "validation"):
+        if not (root / split / "ep_start_end_ids.npy").is_file():
+            raise FileNotFoundError(f"demo config key 'data': {root / split} is not a CALVIN-layout split")
+    return root
+
+
+def encode_stage(cfg: DemoConfig | Any, data: Path, vae: Path, out: Path) -> tuple[Path, Path]:
+    """Latent caches out/cache/{train,val} of both splits (`cfg.encode`, `cfg.val_every`, `cfg.val_limit`)."""
     from vampo.pipeline.encode import encode
 
     train = encode(replace(cfg.encode, data=str(data / "training"), vae=str(vae)), out / "cache" / "train", resume=True)
@@ -102,23 +108,23 @@ def _encode(cfg: DemoConfig, data: Path, vae: Path, out: Path) -> tuple[Path, Pa
     return train, val
 
 
-def _post_train(cfg: DemoConfig, vpm_dir: Path, cache: tuple[Path, Path], out: Path) -> Path:
+def post_train_stage(pt: PostTrainConfig, vpm_dir: Path, cache: tuple[Path, Path], run: Path) -> Path:
+    """GRPO on `vpm_dir` with the demo's caches into `run` (skipped when done, resumed when interrupted)."""
     from vampo.pipeline.post_train import post_train
 
-    run = out / "post_train"
     if not (run / "summary.json").is_file():
-        pt = replace(cfg.post_train, policy=str(vpm_dir), latents=str(cache[0]), heldout_latents=str(cache[1]))
+        pt = replace(pt, policy=str(vpm_dir), latents=str(cache[0]), heldout_latents=str(cache[1]))
         post_train(pt, run, resume=(run / "checkpoint").exists())
     return run / "policy"
 
 
-def _train_agm(cfg: DemoConfig, post_vpm: Path, base: Path, cache: tuple[Path, Path], out: Path) -> Path:
+def train_agm_stage(ta: TrainAGMConfig, vpm: Path, init: Path | None, cache: tuple[Path, Path], run: Path) -> Path:
+    """Video Former + AGM on `vpm`'s features (from `init`'s heads, or fresh) into `run` (skipped / resumed)."""
     from vampo.pipeline.train_agm import train_agm
 
-    run = out / "agm"
     if not (run / "policy" / "vampo_policy.json").is_file():
-        ta = replace(cfg.train_agm, vpm=str(post_vpm), latents=str(cache[0]), heldout_latents=str(cache[1]),
-                     init=str(base))  # fmt: skip
+        ta = replace(ta, vpm=str(vpm), latents=str(cache[0]), heldout_latents=str(cache[1]),
+                     init=None if init is None else str(init))  # fmt: skip
         train_agm(ta, run, resume=(run / "checkpoint").exists())
     return run / "policy"
 
@@ -154,6 +160,39 @@ def write_heldout_videos(vae: Any, preds: dict[str, Tensor], x0: Tensor, n: int,
     return paths
 
 
+def heldout_visual(base_vpm: Any, post_vpm: Any, val_cache: Path, n: int, steps: int, seed: int, videos: int,
+                   video_dir: Path) -> dict[str, Any]:  # fmt: skip
+    """Latent L1/cos of both VPMs on the first `n` held-out windows from the same x_T, paired changes, GIFs."""
+    from vampo.data.latents import LatentDataset
+    from vampo.eval.protocol import paired_bootstrap_diff
+    from vampo.eval.video import latent_metrics
+    from vampo.pipeline.pretrain_vpm import heldout_predictions
+
+    val = LatentDataset(val_cache)
+    idx = list(range(min(n, len(val))))
+    preds, x0 = heldout_predictions({"base": base_vpm, "post_vpm": post_vpm}, val, idx, steps, seed)
+    m = latent_metrics(preds, x0)
+    m["l1_change"] = paired_bootstrap_diff(m["base"]["l1_per_sample"], m["post_vpm"]["l1_per_sample"])
+    m["cos_change"] = paired_bootstrap_diff(m["base"]["cos_per_sample"], m["post_vpm"]["cos_per_sample"])
+    if base_vpm.vae is not None and videos > 0:
+        named = {"base": preds["base"], "post-trained": preds["post_vpm"]}
+        write_heldout_videos(base_vpm.vae, named, x0, videos, video_dir)
+    return m
+
+
+def heldout_actions(policies: dict[str, Any], cache: tuple[Path, Path], n: int, seed: int) -> dict[str, Any]:
+    """Is the action head the bottleneck? Sampled chunks vs the expert's, against the mean-action guess."""
+    from vampo.data.latents import LatentDataset
+    from vampo.pipeline.train_agm import heldout_action_mse
+
+    val, train = LatentDataset(cache[1]), LatentDataset(cache[0])
+    idx = list(range(min(n, len(val))))
+    mean = torch.stack([torch.as_tensor(train[i]["actions"]) for i in range(len(train))]).float().mean(0)
+    target = torch.stack([torch.as_tensor(val[i]["actions"]) for i in idx]).float()  # (N, K, 7)
+    mse = {name: heldout_action_mse(p, val, idx, seed) for name, p in policies.items()}
+    return {"action_mse": mse, "mean_action_mse": float(((target - mean) ** 2).mean())}
+
+
 # ---- the demo --------------------------------------------------------------------------------------------------
 
 
@@ -166,39 +205,47 @@ def _base_dir(base: str) -> Path:
     return path
 
 
+class StageTimer:
+    """`timed(name, fn, *args)` runs one stage, logging its wall time to the run's metrics.jsonl."""
+
+    def __init__(self, runlog: RunLog):
+        self.runlog, self.walls, self.t0 = runlog, {}, time.time()
+
+    def __call__(self, name: str, fn: Any, *args: Any) -> Any:
+        t = time.time()
+        log.info("demo: %s", name)
+        res = fn(*args)
+        self.walls[name] = round(time.time() - t, 1)
+        self.runlog.log(len(self.walls), stage=name, wall_s=self.walls[name])
+        return res
+
+    def total(self) -> float:
+        return round(time.time() - self.t0, 1)
+
+    def close(self, total_wall_s: float) -> None:
+        self.runlog.log(len(self.walls) + 1, stage="report", total_wall_s=total_wall_s)
+        self.runlog.close()
+
+
 def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
     """Run (or resume) the demo into `out`; returns report.json's content."""
-    from vampo.data.latents import LatentDataset
     from vampo.data.text import SentenceEncoder
-    from vampo.eval.protocol import paired_bootstrap_diff
-    from vampo.eval.video import latent_metrics
     from vampo.models.policy import VideoActionPolicy
     from vampo.models.vpm import VideoPredictionModel
     from vampo.pipeline.analyze import analyze_er
-    from vampo.pipeline.pretrain_vpm import heldout_predictions
 
     out = Path(out)
     if cfg.cpu_threads < 1:
         raise ValueError(f"demo config key 'cpu_threads' must be >= 1, got {cfg.cpu_threads}")
     torch.set_num_threads(cfg.cpu_threads)
     resumed = any((out / d).exists() for d in ("post_train", "agm", "eval"))
-    runlog = RunLog(out, cfg)
-    walls: dict[str, float] = {}
-    t_all = time.time()
-
-    def timed(name: str, fn, *args):
-        t = time.time()
-        log.info("demo: %s", name)
-        res = fn(*args)
-        walls[name] = round(time.time() - t, 1)
-        runlog.log(len(walls), stage=name, wall_s=walls[name])
-        return res
+    timed = StageTimer(RunLog(out, cfg))
 
     base_dir = _base_dir(cfg.base)
     data = timed("data", _data, cfg, out)
-    cache = timed("encode", _encode, cfg, data, base_dir / "vpm", out)
-    post_dir = timed("post_train", _post_train, cfg, base_dir / "vpm", cache, out)
-    agm_dir = timed("train_agm", _train_agm, cfg, post_dir, base_dir, cache, out)
+    cache = timed("encode", encode_stage, cfg, data, base_dir / "vpm", out)
+    post_dir = timed("post_train", post_train_stage, cfg.post_train, base_dir / "vpm", cache, out / "post_train")
+    agm_dir = timed("train_agm", train_agm_stage, cfg.train_agm, post_dir, base_dir, cache, out / "agm")
 
     base = VideoActionPolicy.from_pretrained(base_dir).eval()
     post_vpm = VideoPredictionModel.from_pretrained(post_dir).eval()
@@ -208,32 +255,9 @@ def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
         "post_vpm_post_agm": VideoActionPolicy.from_pretrained(agm_dir).eval(),
     }
 
-    def visual() -> dict[str, Any]:
-        val = LatentDataset(cache[1])
-        idx = list(range(min(cfg.heldout, len(val))))
-        preds, x0 = heldout_predictions({"base": base.vpm, "post_vpm": post_vpm}, val, idx, cfg.latent_steps, cfg.seed)
-        m = latent_metrics(preds, x0)
-        m["l1_change"] = paired_bootstrap_diff(m["base"]["l1_per_sample"], m["post_vpm"]["l1_per_sample"])
-        m["cos_change"] = paired_bootstrap_diff(m["base"]["cos_per_sample"], m["post_vpm"]["cos_per_sample"])
-        if base.vpm.vae is not None:
-            named = {"base": preds["base"], "post-trained": preds["post_vpm"]}
-            write_heldout_videos(base.vpm.vae, named, x0, cfg.videos, out / "videos")
-        return m
-
-    lat = timed("latent_metrics", visual)
-
-    def actions() -> dict[str, Any]:
-        # Is the action head the bottleneck? Its sampled chunks vs the expert's, against the mean-action guess.
-        from vampo.pipeline.train_agm import heldout_action_mse
-
-        val, train = LatentDataset(cache[1]), LatentDataset(cache[0])
-        idx = list(range(min(cfg.heldout, len(val))))
-        mean = torch.stack([torch.as_tensor(train[i]["actions"]) for i in range(len(train))]).float().mean(0)
-        target = torch.stack([torch.as_tensor(val[i]["actions"]) for i in idx]).float()  # (N, K, 7)
-        out = {name: heldout_action_mse(p, val, idx, cfg.seed) for name, p in policies.items()}
-        return {"action_mse": out, "mean_action_mse": float(((target - mean) ** 2).mean())}
-
-    act = timed("action_mse", actions)
+    lat = timed("latent_metrics", heldout_visual, base.vpm, post_vpm, cache[1], cfg.heldout, cfg.latent_steps,
+                cfg.seed, cfg.videos, out / "videos")  # fmt: skip
+    act = timed("action_mse", heldout_actions, policies, cache, cfg.heldout, cfg.seed)
     encoder = SentenceEncoder()
     results = {name: timed(f"evaluate_{name}", _evaluate, cfg, name, p, encoder, out) for name, p in policies.items()}
     er: dict[str, Any] = {}
@@ -242,16 +266,15 @@ def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
         er = (json.loads(er_path.read_text()) if er_path.is_file()
               else timed("analyze_er", analyze_er, cfg.er, out / "er", policies, encoder))  # fmt: skip
 
-    report = build_report(cfg, results, lat, er, walls, out)
+    report = build_report(cfg, results, lat, er, timed.walls, out)
     for row in report["rows"]:
         row["action_mse"] = act["action_mse"][row["name"]]
     report["mean_action_mse"] = act["mean_action_mse"]
-    report["wall_s"] = round(time.time() - t_all, 1)
+    report["wall_s"] = timed.total()
     report["resumed"] = resumed  # True: finished stages were skipped, so the wall times are this invocation's
     (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
     write_report_md(report, out)
-    runlog.log(len(walls) + 1, stage="report", total_wall_s=report["wall_s"])
-    runlog.close()
+    timed.close(report["wall_s"])
     return report
 
 
@@ -311,6 +334,30 @@ def build_report(
 # ---- report.md -------------------------------------------------------------------------------------------------
 
 
+def plot_latent_l1(lat: dict[str, Any], out: Path, color: str = "#1f77b4") -> str:
+    """latent_l1.png: held-out L1 per window, base vs post-trained (points below the diagonal improved)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    a, b = np.asarray(lat["base"]["l1_per_sample"]), np.asarray(lat["post_vpm"]["l1_per_sample"])
+    fig, ax = plt.subplots(figsize=(4, 4))
+    ax.scatter(a, b, s=14, color=color)
+    lo, hi = float(min(a.min(), b.min())), float(max(a.max(), b.max()))
+    ax.plot([lo, hi], [lo, hi], color="k", lw=0.8, ls="--", label="no change")
+    copy = lat["copy_first_frame"]["l1"]
+    ax.axhline(copy, color="#2ca02c", lw=0.8, label=f"copy first frame (mean {copy:.4f})")
+    ax.set_xlabel(f"base VPM (mean {a.mean():.4f})")
+    ax.set_ylabel(f"post-trained VPM (mean {b.mean():.4f})")
+    ax.set_title("held-out latent L1 per window", fontsize=10)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "latent_l1.png", dpi=120)
+    plt.close(fig)
+    return "latent_l1.png"
+
+
 def _plots(results: dict[str, dict[str, Any]], lat: dict[str, Any], er: dict[str, Any], out: Path) -> dict[str, str]:
     import matplotlib
 
@@ -363,22 +410,7 @@ def _plots(results: dict[str, dict[str, Any]], lat: dict[str, Any], er: dict[str
         plt.close(fig)
         files["per_task_success"] = "per_task_success.png"
 
-    # Held-out latent L1 per window, base vs post-trained (points below the diagonal improved).
-    a, b = np.asarray(lat["base"]["l1_per_sample"]), np.asarray(lat["post_vpm"]["l1_per_sample"])
-    fig, ax = plt.subplots(figsize=(4, 4))
-    ax.scatter(a, b, s=14, color=colors["post_vpm"])
-    lo, hi = float(min(a.min(), b.min())), float(max(a.max(), b.max()))
-    ax.plot([lo, hi], [lo, hi], color="k", lw=0.8, ls="--", label="no change")
-    copy = lat["copy_first_frame"]["l1"]
-    ax.axhline(copy, color="#2ca02c", lw=0.8, label=f"copy first frame (mean {copy:.4f})")
-    ax.set_xlabel(f"base VPM (mean {a.mean():.4f})")
-    ax.set_ylabel(f"post-trained VPM (mean {b.mean():.4f})")
-    ax.set_title("held-out latent L1 per window", fontsize=10)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "latent_l1.png", dpi=120)
-    plt.close(fig)
-    files["latent_l1"] = "latent_l1.png"
+    files["latent_l1"] = plot_latent_l1(lat, out, colors["post_vpm"])
 
     for key, rel in (("grpo_reward", "post_train/reward.png"), ("grpo_heldout_l1", "post_train/heldout_l1.png"),
                      ("er_spectrum", "er/er_spectrum.png")):  # fmt: skip
@@ -460,15 +492,31 @@ def write_report_md(report: dict[str, Any], out: Path) -> Path:
             f"[{ch['ci95_low']:+.3f}, {ch['ci95_high']:+.3f}]."
         )
     lines += _diagnosis(report)
-    lines += ["", "## Pictures", ""]
-    captions = {
-        "success_in_a_row": "Tasks completed in a row",
-        "latent_l1": "Held-out latent L1 per window (below the diagonal: the post-trained VPM is closer)",
-        "grpo_reward": "GRPO: mean reward per iteration",
-        "grpo_heldout_l1": "GRPO: held-out latent L1 during post-training",
-        "er_spectrum": "Normalised cumulative singular values of ∂a/∂v",
-        "per_task_success": "Success per task (attempted subtasks)",
-    }
+    captions = {"success_in_a_row": "Tasks completed in a row", **CAPTIONS,
+                "per_task_success": "Success per task (attempted subtasks)"}  # fmt: skip
+    lines += pictures_md(files, captions, "chain_video_", "Closed loop (static camera, first chain)")
+    lines += ["## Per-task success", "", "| task | " + " | ".join(f"`{r['name']}`" for r in rows) + " |",
+              "|---|" + "---|" * len(rows)]  # fmt: skip
+    tasks = sorted({t for r in rows for t in r["per_task_success"]})
+    for t in tasks:
+        lines.append(f"| {t} | " + " | ".join(_fmt(r["per_task_success"].get(t), 2) for r in rows) + " |")
+    lines += walls_md(report)
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+CAPTIONS = {
+    "latent_l1": "Held-out latent L1 per window (below the diagonal: the post-trained VPM is closer)",
+    "grpo_reward": "GRPO: mean reward per iteration",
+    "grpo_heldout_l1": "GRPO: held-out latent L1 during post-training",
+    "er_spectrum": "Normalised cumulative singular values of ∂a/∂v",
+}
+
+
+def pictures_md(files: dict[str, str], captions: dict[str, str], rollout_prefix: str, rollout_title: str) -> list[str]:
+    """report.md's picture section: captioned plots, held-out clip GIFs, one closed-loop GIF per row."""
+    lines = ["", "## Pictures", ""]
     for key, cap in captions.items():
         if key in files:
             lines += [f"**{cap}**", "", f"![{cap}]({files[key]})", ""]
@@ -476,18 +524,15 @@ def write_report_md(report: dict[str, Any], out: Path) -> Path:
     if vids:
         lines += ["**Held-out clips, decoded: expert | base | post-trained**", ""]
         lines += [f"![held-out clip {i}]({v})" for i, v in enumerate(vids)] + [""]
-    chains = [(k.removeprefix("chain_video_"), v) for k, v in files.items() if k.startswith("chain_video_")]
-    if chains:
-        lines += ["**Closed loop (static camera, first chain)**", ""]
-        lines += [f"`{name}`: ![{name}]({v})" for name, v in chains] + [""]
-    lines += ["## Per-task success", "", "| task | " + " | ".join(f"`{r['name']}`" for r in rows) + " |",
-              "|---|" + "---|" * len(rows)]  # fmt: skip
-    tasks = sorted({t for r in rows for t in r["per_task_success"]})
-    for t in tasks:
-        lines.append(f"| {t} | " + " | ".join(_fmt(r["per_task_success"].get(t), 2) for r in rows) + " |")
+    rollouts = [(k.removeprefix(rollout_prefix), v) for k, v in files.items() if k.startswith(rollout_prefix)]
+    if rollouts:
+        lines += [f"**{rollout_title}**", ""]
+        lines += [f"`{name}`: ![{name}]({v})" for name, v in rollouts] + [""]
+    return lines
+
+
+def walls_md(report: dict[str, Any]) -> list[str]:
+    """report.md's last section: the wall time of every stage that ran in this invocation."""
     walls = report.get("stage_wall_s", {})
     note = " (this invocation; finished stages of an earlier run were skipped)" if report.get("resumed") else ""
-    lines += ["", f"## Stage wall times (s){note}", "", " · ".join(f"{k} {v}" for k, v in walls.items()), ""]
-    path = out / "report.md"
-    path.write_text("\n".join(lines))
-    return path
+    return ["", f"## Stage wall times (s){note}", "", " · ".join(f"{k} {v}" for k, v in walls.items()), ""]

@@ -83,7 +83,12 @@ def _inputs(policy: VideoActionPolicy, batch: dict, device: torch.device):
         first.append(b["latents_gripper"][:, 0].to(device))
     clip = policy.vpm.cfg.cond.text_encoder == "clip"
     tokens, goal = policy.text(list(b["lang"]) if clip else b["lang_emb"].float())
-    return first, tokens, goal, b["actions"].to(device).float()
+    proprio = None
+    if policy.uses_proprio:
+        if "robot_obs" not in b:
+            raise ValueError("the latent cache has no 'robot_obs', which this policy's AGM reads; re-encode it")
+        proprio = b["robot_obs"].to(device).float()  # (B, 15)
+    return first, tokens, goal, b["actions"].to(device).float(), proprio
 
 
 @dataclass
@@ -93,6 +98,7 @@ class FeatureCache:
     tokens: Tensor  # (N, F, n_cams·h·w, C_feat) fp16 — the Video Former's input
     goal: Tensor  # (N, D_goal)
     actions: Tensor  # (N, K, 7)
+    proprio: Tensor | None  # (N, 15) robot_obs, for heads that read it
 
 
 @torch.no_grad()
@@ -101,25 +107,39 @@ def extract_features(
 ) -> FeatureCache:
     """Features of windows 0..n−1, batch i drawn with generator seed (seed, i): the same cache on every run."""
     device = policy._device()
-    toks, goals, acts = [], [], []
+    toks, goals, acts, props = [], [], [], []
     starts = range(0, n, batch_size)
     for i in tqdm(starts, desc="first-step features", disable=not progress, dynamic_ncols=True):
-        first, tokens, goal, actions = _inputs(policy, [dataset[j] for j in range(i, min(n, i + batch_size))], device)
+        items = [dataset[j] for j in range(i, min(n, i + batch_size))]
+        first, tokens, goal, actions, proprio = _inputs(policy, items, device)
         g = torch.Generator(device=device).manual_seed(seed * 1_000_003 + i)
         toks.append(policy.features(first, tokens, g).to("cpu", torch.float16))  # (b, F, T, C)
         goals.append(goal.float().cpu())
         acts.append(actions.cpu())
-    return FeatureCache(torch.cat(toks), torch.cat(goals), torch.cat(acts))
+        if proprio is not None:
+            props.append(proprio.cpu())
+    return FeatureCache(torch.cat(toks), torch.cat(goals), torch.cat(acts), torch.cat(props) if props else None)
 
 
 @torch.no_grad()
 def heldout_action_mse(policy: VideoActionPolicy, dataset: Dataset, indices: list[int], seed: int = 0) -> float:
     """Mean squared error of sampled action chunks (the AGM's own steps) against the expert chunks."""
     device = policy._device()
-    first, tokens, goal, actions = _inputs(policy, [dataset[j] for j in indices], device)
+    first, tokens, goal, actions, proprio = _inputs(policy, [dataset[j] for j in indices], device)
     g = torch.Generator(device=device).manual_seed(seed)
-    pred = policy.agm.sample(policy.agm_cond(policy.features(first, tokens, g), goal), g)  # (B, K, 7)
+    pred = policy.agm.sample(policy.agm_cond(policy.features(first, tokens, g), goal, proprio), g)  # (B, K, 7)
     return float(((pred - actions) ** 2).mean())
+
+
+def proprio_of(dataset: Dataset, n: int) -> Tensor:
+    """`robot_obs` (n, 15) of windows 0..n−1 (the statistics a fresh head standardises proprioception by)."""
+    rows = []
+    for j in range(n):
+        item = dataset[j]
+        if "robot_obs" not in item:
+            raise ValueError(f"latent cache window {j} has no 'robot_obs', which this policy's AGM reads; re-encode it")
+        rows.append(torch.as_tensor(item["robot_obs"]).float())
+    return torch.stack(rows)
 
 
 def build_policy(cfg: TrainAGMConfig, vpm: VideoPredictionModel, device: torch.device) -> VideoActionPolicy:
@@ -176,6 +196,8 @@ def train_agm(
             cache = extract_features(policy, dataset, train_n, cfg.loop.batch_size, cfg.loop.seed, progress)
         finally:
             torch.set_num_threads(threads)
+    if policy.uses_proprio and cfg.init is None:  # a fresh head standardises proprioception by its own data
+        policy.agm.set_proprio_stats(cache.proprio if cache is not None else proprio_of(dataset, train_n))
 
     def step(i: int, g: torch.Generator):
         idx = sample_indices(train_n, cfg.loop.batch_size, g)
@@ -183,9 +205,10 @@ def train_agm(
             j = torch.tensor(idx)
             feats = cache.tokens[j].to(device).float()  # (b, F, T, C)
             goal, actions = cache.goal[j].to(device), cache.actions[j].to(device)
-            return policy.agm.loss(actions, policy.agm_cond(feats, goal), g), {}, actions.shape[0]
-        first, tokens, goal, actions = _inputs(policy, [dataset[j] for j in idx], device)
-        return policy.loss(first, tokens, goal, actions, g), {}, actions.shape[0]
+            proprio = None if cache.proprio is None else cache.proprio[j]
+            return policy.agm.loss(actions, policy.agm_cond(feats, goal, proprio), g), {}, actions.shape[0]
+        first, tokens, goal, actions, proprio = _inputs(policy, [dataset[j] for j in idx], device)
+        return policy.loss(first, tokens, goal, actions, g, proprio=proprio), {}, actions.shape[0]
 
     @torch.no_grad()
     def evaluate(i: int) -> dict[str, float]:

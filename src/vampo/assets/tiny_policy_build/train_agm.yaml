@@ -1,4 +1,4 @@
-vpm: /tmp/r3/vpm/vpm
+vpm: src/vampo/assets/tiny_policy/vpm
 policy: tiny
 latents: /tmp/real/cache
 heldout_latents: /tmp/real/cache_val
@@ -7,18 +7,19 @@ clip_path: null
 save_vpm: true
 feature_cache: true
 max_windows: 0
+binarize_gripper: null
 init: null
 loop:
-  steps: 1500
+  steps: 3000
   batch_size: 16
   lr: 0.0003
   weight_decay: 0.01
   warmup_steps: 20
   grad_clip: 1.0
   log_every: 25
-  checkpoint_every: 250
+  checkpoint_every: 500
   seed: 0
   device: auto
   tensorboard: true
   mixed_precision: 'no'
-  threads: 2
+  threads: 1
