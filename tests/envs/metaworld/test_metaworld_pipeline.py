@@ -69,7 +69,8 @@ def test_evaluate_a_learned_policy_gets_images_and_metaworld_instructions(gl, tm
     res = evaluate_metaworld(cfg, tmp_path, policy=policy, encoder=encoder, progress=False)
     assert res["mean_success"] == 0.0 and all(e["steps"] == 12 for e in res["episodes"])
     assert len(policy.batches) == 12 // 5 + 1  # one batched call per chunk of 5 for all 4 envs
-    assert policy.batches[0] == {"rgb_static": (4, 64, 64, 3), "rgb_gripper": (4, 32, 32, 3)}
+    # Both cameras and the proprioception (15: MetaWorld's state in the tabletop's robot_obs layout).
+    assert policy.batches[0] == {"rgb_static": (4, 64, 64, 3), "rgb_gripper": (4, 32, 32, 3), "robot_obs": (4, 15)}
     assert set(encoder.seen) == {instruction("reach-v3"), instruction("push-v3")}
     assert (tmp_path / "videos" / "reach-v3_00.gif").is_file()
 
