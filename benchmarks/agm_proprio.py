@@ -29,10 +29,12 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--samples", type=int, default=8, help="chunks averaged for the posterior-mean estimate")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--quick", action="store_true", help="100 steps on 96 + 32 windows (< 1 min; numbers mean little)")
+    ap.add_argument(
+        "--quick", action="store_true", help="60 steps on 96 + 32 windows (about a minute; the numbers mean little)"
+    )
     args = ap.parse_args()
     if args.quick:
-        args.steps = 100
+        args.steps = 60
     torch.set_num_threads(args.threads)
 
     from vampo.data.latents import open_latents
