@@ -207,7 +207,7 @@ class AGMConfig:
     goal_dim: int = 384
     # Proprioception (`robot_obs`, 15) as one more encoder token, standardised by statistics stored with the
     # weights; 0 = none (VPP: vision and language only). The tiny head needs it: on the built-in benchmark's
-    # held-out windows it cuts the action MSE of a 1500-step head from 0.31 to 0.17 (benchmarks/agm_proprio.py).
+    # held-out windows it cuts the action MSE of a 1500-step head from 0.31 to 0.18 (benchmarks/agm_proprio.py).
     proprio_dim: int = 0
     # Action chunk K × action_dim (paper: 10 × 7).
     chunk: int = 10
