@@ -1,4 +1,5 @@
-# vampo demo --env metaworld --preset full --out DIR: the whole method on MetaWorld MT10 (≈ 40 min on 2 CPU cores).
+# vampo demo --env metaworld --preset full --out DIR: the whole method on MetaWorld MT10. ≈ 40 min on 2 free CPU
+# cores by the sum of its stages' solo times (docs/metaworld.md); the one full run measured took 92 min on shared cores.
 # No MetaWorld policy is shipped, so the base is built first: the shipped tabletop VPM fine-tuned on 60 expert
 # episodes (300 steps), a fresh Video Former + AGM on its features (1500 steps). Then GRPO on the VPM, the AGM
 # retrained on post-trained features, and the three variants on the same 3 seeded episodes per task.

@@ -81,7 +81,7 @@ def ablate(cfg: AblateConfig, out: str | Path) -> dict[str, Any]:
                  for name, ov in cfg.variants.items()}  # fmt: skip
     base_dir = _base_dir(d.base)
     data = _data(d, out)
-    cache = encode_stage(d, data, base_dir / "vpm", out)
+    cache = encode_stage(d.encode, d.val_every, d.val_limit, data, base_dir / "vpm", out)
     vpm_dirs = {}
     for i, (name, pt) in enumerate(post_cfgs.items()):
         t = time.time()

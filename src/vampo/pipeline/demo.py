@@ -98,12 +98,14 @@ def given_data(data: str) -> Path:
     return root
 
 
-def encode_stage(cfg: DemoConfig | Any, data: Path, vae: Path, out: Path) -> tuple[Path, Path]:
-    """Latent caches out/cache/{train,val} of both splits (`cfg.encode`, `cfg.val_every`, `cfg.val_limit`)."""
+def encode_stage(
+    enc: EncodeConfig, val_every: int, val_limit: int, data: Path, vae: Path, out: Path
+) -> tuple[Path, Path]:
+    """Latent caches out/cache/{train,val} of both splits; the validation one subsampled by its own every/limit."""
     from vampo.pipeline.encode import encode
 
-    train = encode(replace(cfg.encode, data=str(data / "training"), vae=str(vae)), out / "cache" / "train", resume=True)
-    val_cfg = replace(cfg.encode, data=str(data / "validation"), vae=str(vae), every=cfg.val_every, limit=cfg.val_limit)
+    train = encode(replace(enc, data=str(data / "training"), vae=str(vae)), out / "cache" / "train", resume=True)
+    val_cfg = replace(enc, data=str(data / "validation"), vae=str(vae), every=val_every, limit=val_limit)
     val = encode(val_cfg, out / "cache" / "val", resume=True)
     return train, val
 
@@ -243,7 +245,7 @@ def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
 
     base_dir = _base_dir(cfg.base)
     data = timed("data", _data, cfg, out)
-    cache = timed("encode", encode_stage, cfg, data, base_dir / "vpm", out)
+    cache = timed("encode", encode_stage, cfg.encode, cfg.val_every, cfg.val_limit, data, base_dir / "vpm", out)
     post_dir = timed("post_train", post_train_stage, cfg.post_train, base_dir / "vpm", cache, out / "post_train")
     agm_dir = timed("train_agm", train_agm_stage, cfg.train_agm, post_dir, base_dir, cache, out / "agm")
 
@@ -285,6 +287,30 @@ def _paired_chains(a: dict[str, Any], b: dict[str, Any]) -> dict[str, float]:
     return paired_bootstrap_diff([c["completed"] for c in a["chains"]], [c["completed"] for c in b["chains"]])
 
 
+VPM_OF = {"base": "base", "post_vpm": "post_vpm", "post_vpm_post_agm": "post_vpm"}  # row → its VPM's metrics
+
+
+def row_identity(name: str, lat: dict[str, Any]) -> dict[str, Any]:
+    """The part of a report row every benchmark shares: which VPM and AGM it is, and that VPM's latent metrics."""
+    return {
+        "name": name,
+        "vpm": "post-trained" if VPM_OF[name] != "base" else "base",
+        "agm": "retrained on post-trained features" if name == "post_vpm_post_agm" else "base",
+        "latent_l1": lat[VPM_OF[name]]["l1"],
+        "latent_cos": lat[VPM_OF[name]]["cos"],
+    }
+
+
+def latent_summary(lat: dict[str, Any]) -> dict[str, Any]:
+    """Report-level latent entries: copy-first-frame baseline, paired changes, number of held-out windows."""
+    return {
+        "copy_first_frame": {"latent_l1": lat["copy_first_frame"]["l1"], "latent_cos": lat["copy_first_frame"]["cos"]},
+        "latent_l1_change": lat["l1_change"],
+        "latent_cos_change": lat["cos_change"],
+        "heldout_windows": len(lat["base"]["l1_per_sample"]),
+    }
+
+
 def build_report(
     cfg: DemoConfig,
     results: dict[str, dict[str, Any]],
@@ -294,20 +320,15 @@ def build_report(
     out: Path,
 ) -> dict[str, Any]:
     """report.json (DESIGN.md §8): one row per variant, plus the comparisons and where the pictures are."""
-    vpm_of = {"base": "base", "post_vpm": "post_vpm", "post_vpm_post_agm": "post_vpm"}
     rows = []
     for name in ROWS:
         r = results[name]
         row = {
-            "name": name,
-            "vpm": "post-trained" if vpm_of[name] != "base" else "base",
-            "agm": "retrained on post-trained features" if name == "post_vpm_post_agm" else "base",
+            **row_identity(name, lat),
             "success_in_a_row": r["success_in_a_row"],
             "avg_len": r["avg_len"],
             "avg_len_ci95": r["avg_len_ci95"],
             "num_chains": r["num_chains"],
-            "latent_l1": lat[vpm_of[name]]["l1"],
-            "latent_cos": lat[vpm_of[name]]["cos"],
             "per_task_success": {t: v["success_rate"] for t, v in r["per_task"].items()},
         }
         if name in er:
@@ -317,14 +338,11 @@ def build_report(
     return {
         "benchmark": "vampo tabletop (CALVIN protocol), scene " + "".join(cfg.evaluate.scenes),
         "rows": rows,
-        "copy_first_frame": {"latent_l1": lat["copy_first_frame"]["l1"], "latent_cos": lat["copy_first_frame"]["cos"]},
-        "latent_l1_change": lat["l1_change"],
-        "latent_cos_change": lat["cos_change"],
+        **latent_summary(lat),
         "avg_len_change": {
             "post_vpm": _paired_chains(results["base"], results["post_vpm"]),
             "post_vpm_post_agm": _paired_chains(results["base"], results["post_vpm_post_agm"]),
         },
-        "heldout_windows": len(lat["base"]["l1_per_sample"]),
         "latent_steps": cfg.latent_steps,
         "stage_wall_s": walls,
         "files": _plots(results, lat, er, out),

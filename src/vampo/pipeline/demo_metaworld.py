@@ -33,9 +33,11 @@ from vampo.pipeline.demo import (
     given_data,
     heldout_actions,
     heldout_visual,
+    latent_summary,
     pictures_md,
     plot_latent_l1,
     post_train_stage,
+    row_identity,
     train_agm_stage,
     walls_md,
 )
@@ -169,7 +171,7 @@ def demo_metaworld(cfg: MetaWorldDemoConfig, out: str | Path) -> dict[str, Any]:
     encoder = SentenceEncoder()  # one instance for the instructions of data and evaluation
 
     data = timed("data", _data, cfg, out, encoder)
-    cache = timed("encode", encode_stage, cfg, data, init, out)
+    cache = timed("encode", encode_stage, cfg.encode, cfg.val_every, cfg.val_limit, data, init, out)
     if cfg.base == "build":
         base_vpm_dir = timed("base_vpm", _base_vpm, cfg, init, cache, out / "base")
         base_dir = timed("base_agm", train_agm_stage, cfg.base_agm, base_vpm_dir, None, cache, out / "base" / "agm")
@@ -228,20 +230,15 @@ def build_report(
     """report.json: one row per variant (mean success over tasks, per-task rates, latent and action metrics)."""
     from vampo.eval.protocol import paired_bootstrap_diff
 
-    vpm_of = {"base": "base", "post_vpm": "post_vpm", "post_vpm_post_agm": "post_vpm"}
     rows = []
     for name in ROWS:
         r = results[name]
         row = {
-            "name": name,
-            "vpm": "post-trained" if vpm_of[name] != "base" else "base",
-            "agm": "retrained on post-trained features" if name == "post_vpm_post_agm" else "base",
+            **row_identity(name, lat),
             "mean_success": r["mean_success"],
             "mean_success_ci95": _success_ci(r),
             "episodes": len(r["episodes"]),
             "per_task_success": {t: v["success_rate"] for t, v in r["per_task"].items()},
-            "latent_l1": lat[vpm_of[name]]["l1"],
-            "latent_cos": lat[vpm_of[name]]["cos"],
             "action_mse": act["action_mse"][name],
         }
         if name in er:
@@ -256,13 +253,10 @@ def build_report(
         "base": "built here (tabletop VPM fine-tuned on MetaWorld + a fresh AGM)" if cfg.base == "build" else cfg.base,
         "rows": rows,
         "mean_action_mse": act["mean_action_mse"],
-        "copy_first_frame": {"latent_l1": lat["copy_first_frame"]["l1"], "latent_cos": lat["copy_first_frame"]["cos"]},
-        "latent_l1_change": lat["l1_change"],
-        "latent_cos_change": lat["cos_change"],
+        **latent_summary(lat),
         # Per-episode success, paired (same seeds, same noise); the mean difference equals the row difference
         # of mean success when every task has the same number of episodes.
         "success_change": {n: paired_bootstrap_diff(base_eps, _episode_success(results[n])) for n in ROWS[1:]},
-        "heldout_windows": len(lat["base"]["l1_per_sample"]),
         "latent_steps": cfg.latent_steps,
         "stage_wall_s": walls,
         "files": _plots(results, lat, out),
