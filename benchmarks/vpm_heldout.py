@@ -1,0 +1,85 @@
+"""Where does a VPM's sample error come from? Latent L1 of ODE samples, of the conditional mean and of copying.
+
+On the same windows of a training and a held-out latent cache (future frames 1..F−1, latent space):
+
+- `copy_first`: the first frame repeated — the "nothing moves" baseline;
+- `mean_xT`: one denoiser call on pure noise, D(x_T; σ_max, c) ≈ E[x0 | c], the model's best L2 guess from the
+  condition alone (no sampler involved);
+- `posterior_sigma_data`: D(x0 + σ_data·ε; σ_data, c), what the model makes of a noisy view of the truth;
+- `ode{n}@{σ_max}`: Euler ODE samples of n Karras steps from σ_max to the VPM's σ_min (same x_T for all).
+
+A sampler problem shows as ODE samples far worse than `mean_xT`; an under-fitted model as `mean_xT` worse than
+`copy_first` on the training windows as well. Prints one JSON line.
+
+    python benchmarks/vpm_heldout.py --latents runs/cache --heldout-latents runs/cache_val          # ≈ 2 min
+    python benchmarks/vpm_heldout.py --latents runs/cache --heldout-latents runs/cache_val --quick  # ≈ 10 s
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import torch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--vpm", default="shipped", help="VPM folder (diffusers layout), or 'shipped'")
+    ap.add_argument("--latents", required=True, help="training latent cache (windows spread evenly over it)")
+    ap.add_argument("--heldout-latents", required=True, help="held-out latent cache (its first windows)")
+    ap.add_argument("--windows", type=int, default=32)
+    ap.add_argument("--steps", default="5,10,20", help="comma-separated ODE step counts")
+    ap.add_argument("--sigma-max", default="", help="comma-separated σ_max values (default: the VPM's own)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--quick", action="store_true", help="8 windows, 5 steps (the numbers mean little)")
+    args = ap.parse_args()
+    if args.quick:
+        args.windows, args.steps = 8, "5"
+    torch.set_num_threads(args.threads)
+
+    from vampo.data.latents import LatentDataset, collate_latents
+    from vampo.diffusion import karras_sigmas
+    from vampo.eval.video import sample_with_fixed_noise
+    from vampo.models.assets import load_shipped_policy
+    from vampo.models.vpm import VideoPredictionModel
+    from vampo.pipeline.pretrain_vpm import cond_from_batch
+
+    t0 = time.time()
+    vpm = load_shipped_policy().vpm if args.vpm == "shipped" else VideoPredictionModel.from_pretrained(args.vpm)
+    vpm.eval()
+    c = vpm.cfg.cond
+    steps = [int(s) for s in args.steps.split(",")]
+    sigma_maxes = [float(s) for s in args.sigma_max.split(",")] if args.sigma_max else [c.sigma_max]
+    out: dict[str, dict[str, float]] = {}
+    for split, path in (("training", args.latents), ("heldout", args.heldout_latents)):
+        ds = LatentDataset(path)
+        n = min(args.windows, len(ds))
+        # training windows spread over the cache (its first ones are a single episode); held-out ones from the start
+        idx = [round(i * (len(ds) - 1) / max(n - 1, 1)) for i in range(n)] if split == "training" else list(range(n))
+        batch = collate_latents([ds[i] for i in idx])
+        x0 = batch["latents"].float()  # (N, F, C, h, w)
+        cond = cond_from_batch(batch, torch.device("cpu"))
+
+        def l1(pred: torch.Tensor, x0: torch.Tensor = x0) -> float:
+            return round((pred[:, 1:] - x0[:, 1:]).abs().mean().item(), 5)  # future frames only
+
+        g = torch.Generator().manual_seed(args.seed)
+        row = {"windows": n, "copy_first": l1(x0[:, :1].expand_as(x0))}
+        with torch.no_grad():
+            x_T = torch.randn(x0.shape, generator=g)  # (N, F, C, h, w), scaled by each σ_max below
+            row["mean_xT"] = l1(vpm(c.sigma_max * x_T, c.sigma_max, cond))
+            sd = vpm.pre.sigma_data
+            row["posterior_sigma_data"] = l1(vpm(x0 + sd * torch.randn(x0.shape, generator=g), sd, cond))
+            for smax in sigma_maxes:
+                for k in steps:
+                    sigmas = karras_sigmas(k, c.sigma_min, smax)
+                    row[f"ode{k}@{smax:g}"] = l1(sample_with_fixed_noise(vpm, cond, sigmas, smax * x_T))
+        out[split] = row
+    print(json.dumps({"benchmark": "vpm_heldout", "vpm": args.vpm, **out, "wall_s": round(time.time() - t0, 1)}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,75 @@
+"""The logic inside benchmark scripts that is not a timing: windows and the closed-loop controller of the ceiling."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vampo.data.calvin import CalvinWriter
+from vampo.envs.tabletop.tasks import TASK_INDEX, TASKS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+class _Encoder:
+    dim = 384
+
+    def encode(self, texts):
+        return np.zeros((len(texts), 384), np.float32)
+
+
+def _split(tmp_path: Path) -> tuple[Path, dict[str, np.ndarray]]:
+    rng = np.random.default_rng(0)
+    t = 9
+    ep = {
+        "rgb_static": np.zeros((t, 64, 64, 3), np.uint8),
+        "rgb_gripper": np.zeros((t, 32, 32, 3), np.uint8),
+        "depth_static": np.zeros((t, 64, 64), np.float32),
+        "depth_gripper": np.zeros((t, 32, 32), np.float32),
+        "actions": rng.normal(size=(t, 7)),
+        "rel_actions": rng.uniform(-1, 1, (t, 7)),
+        "robot_obs": rng.normal(size=(t, 15)),
+        "scene_obs": rng.normal(size=(t, 24)),
+    }
+    w = CalvinWriter(tmp_path / "training")
+    w.add_episode(ep, [(0, 4, "open the drawer", "open_drawer"), (5, 8, "turn on the led", "turn_on_led")], "A")
+    w.flush(_Encoder())
+    return tmp_path / "training", ep
+
+
+def test_ceiling_windows_are_state_task_and_clamped_chunks(tmp_path):
+    ceiling = _script("imitation_ceiling")
+    split, ep = _split(tmp_path)
+    X, Y, A, n_ann = ceiling.load_windows(str(split), chunk=3)
+    assert n_ann == 2 and X.dtype == Y.dtype == np.float32
+    assert X.shape == (5 + 4, 15 + 24 + len(TASKS)) and Y.shape == (9, 3 * 7)
+    assert A.tolist() == [0] * 5 + [1] * 4
+    # frame 7 of the second subtask (frames 5..8): its chunk is actions 7, 8, 8 — clamped at the subtask's end
+    row = 5 + 2
+    np.testing.assert_allclose(X[row, :15], ep["robot_obs"][7], rtol=1e-6)
+    np.testing.assert_allclose(X[row, 15:39], ep["scene_obs"][7], rtol=1e-6)
+    assert X[row, 39:].argmax() == TASK_INDEX["turn_on_led"] and X[row, 39:].sum() == 1
+    np.testing.assert_allclose(Y[row].reshape(3, 7), ep["rel_actions"][[7, 8, 8]], rtol=1e-6)
+    # a chunk never crosses into the next subtask: frame 4 is the first subtask's last
+    np.testing.assert_allclose(Y[4].reshape(3, 7), ep["rel_actions"][[4, 4, 4]], rtol=1e-6)
+
+
+def test_ceiling_controller_executes_a_prefix_with_a_binary_gripper():
+    ceiling = _script("imitation_ceiling")
+    d = 15 + 24 + len(TASKS)
+    net = torch.nn.Linear(d, 4 * 7)
+    ctrl = ceiling.StateController(net, torch.zeros(d), torch.ones(d), chunk=4, execute=2, n=3)
+    ctrl.begin(None, ["open_drawer", None, "turn_on_led"], np.array([True, False, True]))
+    assert ctrl.onehot[0, TASK_INDEX["open_drawer"]] == 1 and ctrl.onehot[1].sum() == 0
+    state = {"robot_obs": np.ones((3, 15)), "scene_obs": np.zeros((3, 24))}
+    a = ctrl.act(None, state, np.ones(3, bool))
+    assert a.shape == (3, 2, 7)
+    assert set(np.unique(a[..., 6])) <= {-1.0, 1.0}
