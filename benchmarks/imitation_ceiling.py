@@ -134,8 +134,7 @@ def main() -> None:
     train_s = time.time() - t0
 
     def run(make_ctrl, seqs) -> tuple[float, dict[str, float]]:
-        with torch.no_grad():
-            res = run_chains(make_ctrl(len(seqs)), seqs, max_steps=360, progress=False)
+        res = run_chains(make_ctrl(len(seqs)), seqs, max_steps=360, progress=False)  # both controllers act without grad
         done = [r.completed for r in res.chains]
         cat: dict[str, list[int]] = defaultdict(list)
         for (_, _, chain), d in zip(seqs, done, strict=True):

@@ -42,7 +42,7 @@ def main() -> None:
 
     from vampo.data.latents import LatentDataset, collate_latents
     from vampo.diffusion import karras_sigmas
-    from vampo.eval.video import sample_with_fixed_noise
+    from vampo.eval.video import latent_metrics, sample_with_fixed_noise
     from vampo.models.assets import load_shipped_policy
     from vampo.models.vpm import VideoPredictionModel
     from vampo.pipeline.pretrain_vpm import cond_from_batch
@@ -62,21 +62,19 @@ def main() -> None:
         batch = collate_latents([ds[i] for i in idx])
         x0 = batch["latents"].float()  # (N, F, C, h, w)
         cond = cond_from_batch(batch, torch.device("cpu"))
-
-        def l1(pred: torch.Tensor, x0: torch.Tensor = x0) -> float:
-            return round((pred[:, 1:] - x0[:, 1:]).abs().mean().item(), 5)  # future frames only
-
         g = torch.Generator().manual_seed(args.seed)
-        row = {"windows": n, "copy_first": l1(x0[:, :1].expand_as(x0))}
         with torch.no_grad():
             x_T = torch.randn(x0.shape, generator=g)  # (N, F, C, h, w), scaled by each σ_max below
-            row["mean_xT"] = l1(vpm(c.sigma_max * x_T, c.sigma_max, cond))
+            preds = {"mean_xT": vpm(c.sigma_max * x_T, c.sigma_max, cond)}
             sd = vpm.pre.sigma_data
-            row["posterior_sigma_data"] = l1(vpm(x0 + sd * torch.randn(x0.shape, generator=g), sd, cond))
+            preds["posterior_sigma_data"] = vpm(x0 + sd * torch.randn(x0.shape, generator=g), sd, cond)
             for smax in sigma_maxes:
                 for k in steps:
                     sigmas = karras_sigmas(k, c.sigma_min, smax)
-                    row[f"ode{k}@{smax:g}"] = l1(sample_with_fixed_noise(vpm, cond, sigmas, smax * x_T))
+                    preds[f"ode{k}@{smax:g}"] = sample_with_fixed_noise(vpm, cond, sigmas, smax * x_T)
+        m = latent_metrics(preds, x0)  # future frames 1..F−1, plus copy_first_frame
+        row = {"windows": n, "copy_first": round(m.pop("copy_first_frame")["l1"], 5)}
+        row.update({name: round(v["l1"], 5) for name, v in m.items()})
         out[split] = row
     print(json.dumps({"benchmark": "vpm_heldout", "vpm": args.vpm, **out, "wall_s": round(time.time() - t0, 1)}))
 
