@@ -214,6 +214,7 @@ def post_train(cfg: PostTrainConfig, out: str | Path, resume: bool = False) -> d
             raise ValueError(f"post-train config key 'cpu_threads': must be >= 1, got {cfg.cpu_threads}")
         torch.set_num_threads(cfg.cpu_threads)
     info = init_distributed("cuda" if _device(cfg.device).type == "cuda" else "cpu")
+    finished = False
     try:
         device = _device(cfg.device, info)
         info = dataclasses.replace(info, device=str(device) if device.type == "cuda" else "cpu")
@@ -245,9 +246,10 @@ def post_train(cfg: PostTrainConfig, out: str | Path, resume: bool = False) -> d
             summary = {**summarize(all_rows), "world_size": info.world_size, "param_sync_max_diff": sync}
             (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
             _save_policy(trainer, out / "policy")
+        finished = True
         return summary
     finally:
-        shutdown_distributed()
+        shutdown_distributed(barrier=finished)
 
 
 def _reward_kwargs(cfg: PostTrainConfig, policy: nn.Module, dataset: Any) -> dict[str, Any]:

@@ -53,9 +53,15 @@ def init_distributed(device: str = "cpu") -> DistInfo:
     return DistInfo(rank=rank, world_size=world, local_rank=local, device=coll_device)
 
 
-def shutdown_distributed() -> None:
-    if dist.is_initialized():
-        dist.destroy_process_group()
+def shutdown_distributed(barrier: bool = True) -> None:
+    """Leave the process group; `barrier` first, so that no rank tears down its gloo pairs and exits while
+    another still works (an early exit aborted about 1 in 20 CPU torchrun runs with "terminate called without
+    an active exception"). Pass barrier=False when leaving on an error, where the other ranks may never come."""
+    if not dist.is_initialized():
+        return
+    if barrier:
+        dist.barrier()
+    dist.destroy_process_group()
 
 
 def rank_seed(seed: int, rank: int, stream: int = 0) -> int:
