@@ -6,7 +6,10 @@ On the same windows of a training and a held-out latent cache (future frames 1..
 - `mean_xT`: one denoiser call on pure noise, D(x_T; σ_max, c) ≈ E[x0 | c], the model's best L2 guess from the
   condition alone (no sampler involved);
 - `posterior_sigma_data`: D(x0 + σ_data·ε; σ_data, c), what the model makes of a noisy view of the truth;
-- `ode{n}@{σ_max}`: Euler ODE samples of n Karras steps from σ_max to the VPM's σ_min (same x_T for all).
+- `ode{n}@{σ_max}`: Euler ODE samples of n Karras steps from σ_max to the VPM's σ_min (same x_T for all);
+- `nearest_motion`: no model — the motion (x_t − x_0) of the training window with the same task (any task if
+  none), from another episode, whose first frame is nearest in L1, added to this first frame: a sample from the
+  training data's own empirical conditional, i.e. what a sampler that had memorised the demonstrations scores.
 
 A sampler problem shows as ODE samples far worse than `mean_xT`; an under-fitted model as `mean_xT` worse than
 `copy_first` on the training windows as well. Prints one JSON line.
@@ -54,6 +57,8 @@ def main() -> None:
     steps = [int(s) for s in args.steps.split(",")]
     sigma_maxes = [float(s) for s in args.sigma_max.split(",")] if args.sigma_max else [c.sigma_max]
     out: dict[str, dict[str, float]] = {}
+    bank = LatentDataset(args.latents)
+    bank_items = [bank[i] for i in range(len(bank))]
     for split, path in (("training", args.latents), ("heldout", args.heldout_latents)):
         ds = LatentDataset(path)
         n = min(args.windows, len(ds))
@@ -72,11 +77,30 @@ def main() -> None:
                 for k in steps:
                     sigmas = karras_sigmas(k, c.sigma_min, smax)
                     preds[f"ode{k}@{smax:g}"] = sample_with_fixed_noise(vpm, cond, sigmas, smax * x_T)
+        items = [ds[i] for i in idx]
+        preds["nearest_motion"] = nearest_motion(items, bank_items, same_split=split == "training")
         m = latent_metrics(preds, x0)  # future frames 1..F−1, plus copy_first_frame
         row = {"windows": n, "copy_first": round(m.pop("copy_first_frame")["l1"], 5)}
         row.update({name: round(v["l1"], 5) for name, v in m.items()})
         out[split] = row
     print(json.dumps({"benchmark": "vpm_heldout", "vpm": args.vpm, **out, "wall_s": round(time.time() - t0, 1)}))
+
+
+def nearest_motion(items: list[dict], bank: list[dict], same_split: bool) -> torch.Tensor:
+    """(N, F, C, h, w): each window's first frame plus the motion of its nearest same-task bank window."""
+    first = torch.stack([b["latents"][0].float() for b in bank])  # (M, C, h, w)
+    preds = []
+    for it in items:
+        x = it["latents"].float()  # (F, C, h, w)
+        ok = torch.tensor([b["task"] == it["task"] for b in bank])
+        if same_split:  # overlapping windows of the same episode would be copies of the truth
+            ok &= torch.tensor([int(b["episode"]) != int(it["episode"]) for b in bank])
+        if not ok.any():  # a task the bank lacks: the nearest first frame of any task (still another episode)
+            ok = torch.tensor([not same_split or int(b["episode"]) != int(it["episode"]) for b in bank])
+        d = (first - x[0]).abs().flatten(1).mean(1).masked_fill(~ok, float("inf"))  # (M,)
+        nb = bank[int(d.argmin())]["latents"].float()
+        preds.append(x[:1] + (nb - nb[:1]))  # (F, C, h, w)
+    return torch.stack(preds)
 
 
 if __name__ == "__main__":

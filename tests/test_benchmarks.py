@@ -73,3 +73,23 @@ def test_ceiling_controller_executes_a_prefix_with_a_binary_gripper():
     a = ctrl.act(None, state, np.ones(3, bool))
     assert a.shape == (3, 2, 7)
     assert set(np.unique(a[..., 6])) <= {-1.0, 1.0}
+
+
+def test_nearest_motion_takes_the_same_task_window_of_another_episode():
+    nearest_motion = _script("vpm_heldout").nearest_motion
+
+    def win(first: float, step: float, task: str, episode: int) -> dict:
+        lat = first + step * torch.arange(3.0)[:, None, None, None].expand(3, 1, 2, 2)  # (F, C, h, w)
+        return {"latents": lat, "task": task, "episode": torch.tensor(episode)}
+
+    bank = [win(0.0, 1.0, "a", 0), win(0.1, 2.0, "a", 1), win(5.0, 3.0, "a", 2), win(0.3, 9.0, "b", 1)]
+    query = win(0.05, 0.0, "a", 0)
+    # held-out query: nearest first frame among task "a" is episode 0's (0.0), its motion +1 per frame
+    held = nearest_motion([query], bank, same_split=False)[0]
+    assert torch.allclose(held[:, 0, 0, 0], torch.tensor([0.05, 1.05, 2.05]))
+    # training query of episode 0: its own episode is excluded → episode 1's window (motion +2 per frame)
+    train = nearest_motion([query], bank, same_split=True)[0]
+    assert torch.allclose(train[:, 0, 0, 0], torch.tensor([0.05, 2.05, 4.05]))
+    # a task the bank lacks falls back to the nearest first frame of any task
+    other = nearest_motion([win(0.0, 0.0, "c", 3)], bank, same_split=True)[0]
+    assert torch.allclose(other[:, 0, 0, 0], torch.tensor([0.0, 1.0, 2.0]))
