@@ -39,3 +39,20 @@ def test_chunks_are_executed_and_videos_recorded(seqs):
     assert res.summary["num_chains"] == 4
     js = res.to_json()
     assert set(js) >= {"success_in_a_row", "avg_len", "per_task", "chains"}
+
+
+def test_observer_sees_every_executed_action_then_the_final_frame(seqs):
+    calls = []
+    res = run_chains(
+        RandomController(3, seed=1),
+        seqs[:3],
+        max_steps=20,
+        progress=False,
+        observer=lambda obs, state, a: calls.append((obs["robot_obs"].copy(), state["robot_obs"].copy(), a)),
+    )
+    steps = max(sum(c.steps) for c in res.chains)  # the loop runs until the longest chain ends
+    assert len(calls) == steps + 1 and calls[-1][2] is None
+    assert all(a.shape == (3, 7) for _, _, a in calls[:-1])
+    assert np.allclose(calls[0][0], calls[0][1], atol=1e-6)  # the state the controller saw is the observed one
+    # the step after an action starts from a state the action moved
+    assert not np.allclose(calls[1][1], calls[0][1])

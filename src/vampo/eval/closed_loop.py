@@ -31,6 +31,9 @@ class Controller(Protocol):
         """Action chunks (N, K, 7) for the envs in `mask` (rows outside it may be anything)."""
 
 
+Observer = Callable[[Mapping[str, np.ndarray], Mapping[str, np.ndarray], "np.ndarray | None"], None]
+
+
 @dataclass
 class ChainResult:
     scene: str
@@ -96,11 +99,14 @@ def run_chains(
     record: int = 0,
     progress: bool = True,
     env: Any = None,
+    observer: Observer | None = None,
 ) -> EvalResult:
     """Run every (scene, start state, chain) with `controller`; returns chain results and the summary.
 
     `env`: a pre-built VecEnv with one env per sequence and an `.oracle` (e.g. `vampo.envs.calvin.CalvinVecEnv`);
     None builds a `TabletopVecEnv` of the sequences' scenes (`image_size`, `gripper_size` apply only then).
+    `observer(obs, state, action)` sees every step before it is executed (action (N, 7)) and, after the last
+    one, the final observation with action None — how expert rollouts are recorded into a dataset.
     """
     if not sequences:
         raise ValueError("no evaluation sequences given")
@@ -128,8 +134,11 @@ def run_chains(
     frames: list[np.ndarray] = []
     bar = tqdm(total=int(lengths.sum()), desc="subtasks", disable=not progress, leave=False)
     while active.any():
-        queue.refill(controller, obs, env.get_state(), active)
+        state = env.get_state()
+        queue.refill(controller, obs, state, active)
         a = queue.pop()  # (N, 7)
+        if observer is not None:
+            observer(obs, state, a)
         if record:
             frames.append(obs["rgb_static"][:record].copy())
         obs = env.step(a)
@@ -154,6 +163,8 @@ def run_chains(
             queue.drop(nxt)  # the rest of the old chunk was for the old instruction: re-plan
             controller.begin(now, [chains[i][k[i]] if nxt[i] else None for i in range(n)], nxt)
     bar.close()
+    if observer is not None:
+        observer(obs, env.get_state(), None)
     if record:
         frames.append(obs["rgb_static"][:record].copy())
     chain_len = int(lengths.max())
@@ -171,12 +182,19 @@ def run_chains(
 
 
 class ExpertController:
-    """The scripted experts as a controller (K = 1): the benchmark's upper reference."""
+    """The scripted experts as a controller (K = 1): the benchmark's upper reference and the data recorder.
 
-    def __init__(self, scenes: Sequence[str], noise: float = 0.0, seed: int = 0):
+    `rng` (overrides `seed`) lets a caller share one generator with the rest of its sampling.
+    """
+
+    def __init__(
+        self, scenes: Sequence[str], noise: float = 0.0, seed: int = 0, rng: np.random.Generator | None = None
+    ):
         from vampo.envs.tabletop.experts import TabletopExpert
 
-        self.expert = TabletopExpert(list(scenes), noise=noise, rng=np.random.default_rng(seed))
+        self.expert = TabletopExpert(
+            list(scenes), noise=noise, rng=rng if rng is not None else np.random.default_rng(seed)
+        )
 
     def begin(self, state, tasks, mask):
         self.expert.begin(state, tasks, mask)

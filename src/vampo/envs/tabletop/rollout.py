@@ -10,7 +10,6 @@ import numpy as np
 
 from vampo.envs.tabletop import scene as S
 from vampo.envs.tabletop.env import TabletopVecEnv
-from vampo.envs.tabletop.experts import TabletopExpert
 
 FRAME_KEYS = ("rgb_static", "rgb_gripper", "depth_static", "depth_gripper", "robot_obs", "scene_obs")
 
@@ -50,66 +49,55 @@ def run_expert_chains(
     gripper_size: int = 32,
     depth: bool = True,
 ) -> list[ChainRollout]:
-    """Execute every chain with the experts, all envs batched; returns one `ChainRollout` per chain."""
+    """Execute every chain with the experts, all envs batched, through the evaluation's chain loop
+    (`vampo.eval.closed_loop.run_chains`); returns one `ChainRollout` per chain."""
+    from vampo.eval.closed_loop import ExpertController, run_chains
+
     n = len(chains)
     env = TabletopVecEnv(n, list(scenes), image_size, gripper_size, depth=depth and record, render=record,
                          gripper_filter="bilinear")  # fmt: skip
-    obs = env.reset(states={k: np.stack([np.asarray(s[k]) for s in states]) for k in ("robot_obs", "scene_obs")})
-    expert = TabletopExpert(env.layout, noise=noise, rng=rng)
-    results = [ChainRollout(scenes[i], tuple(chains[i])) for i in range(n)]
-    k = np.zeros(n, int)
-    active = np.array([len(c) > 0 for c in chains])
-    sub_start = env.get_state()
-    sub_steps = np.zeros(n, int)
-    expert.begin(sub_start, [c[0] if len(c) else None for c in chains])
-    keys = [key for key in FRAME_KEYS if key in obs]
-    rec = {key: [] for key in keys} if record else None
-    rec_rel, rec_abs = [], []
-    t = 0
-    while active.any():
-        state = env.get_state()
-        a = expert.act(state)
-        if record:
-            for key in keys:
-                rec[key].append(obs[key])
-            rec_rel.append(a.astype(np.float64))
-            rec_abs.append(absolute_actions(state["robot_obs"], a.astype(np.float64)))
-        obs = env.step(a)
-        t += 1
-        sub_steps += active
-        cur = [chains[i][k[i]] if active[i] else chains[i][0] if len(chains[i]) else "open_drawer" for i in range(n)]
-        ok = env.oracle.success(sub_start, env.get_state(), cur) & active
-        timeout = active & ~ok & (sub_steps >= max_steps)
-        for i in np.flatnonzero(ok):
-            results[i].completed += 1
-            results[i].success_frames.append(t)
-        k += ok
-        finished = ok & (k >= np.array([len(c) for c in chains]))
-        active &= ~finished & ~timeout
-        nxt = ok & active
-        if nxt.any():
-            new_state = env.get_state()
-            for key in ("robot_obs", "scene_obs"):
-                sub_start[key][nxt] = new_state[key][nxt]
-            sub_steps[nxt] = 0
-            expert.begin(new_state, [chains[i][k[i]] if nxt[i] else None for i in range(n)], mask=nxt)
-    if record:
-        for key in keys:
-            rec[key].append(obs[key])
-        last = env.get_state()
-        stop = np.zeros((n, 7))
-        stop[:, 6] = last["robot_obs"][:, S.GRIP_ACTION]
-        rec_rel.append(stop)
-        rec_abs.append(absolute_actions(last["robot_obs"], stop))
-        stacked = {key: np.stack(v, 1) for key, v in rec.items()}  # (N, T+1, ...)
-        rel, ab = np.stack(rec_rel, 1), np.stack(rec_abs, 1)
+    recorder = _Recorder() if record else None
+    sequences = [(scenes[i], states[i], tuple(chains[i])) for i in range(n)]
+    out = run_chains(ExpertController(list(scenes), noise=noise, rng=rng), sequences, max_steps=max_steps,
+                     progress=False, env=env, observer=recorder)  # fmt: skip
+    results = []
+    for r in out.chains:
+        done_at = np.cumsum(r.steps[: r.completed]).tolist()  # an env is active from t = 0 until its chain ends
+        results.append(ChainRollout(r.scene, r.chain, r.completed, [int(t) for t in done_at]))
+    if recorder is not None:
+        recorder.cut(results)
+    return results
+
+
+class _Recorder:
+    """Chain-loop observer that keeps every frame and the relative and absolute action taken from it."""
+
+    def __init__(self) -> None:
+        self.obs: dict[str, list[np.ndarray]] = {}
+        self.rel: list[np.ndarray] = []
+        self.abs: list[np.ndarray] = []
+
+    def __call__(self, obs: Mapping[str, np.ndarray], state: Mapping[str, np.ndarray], a: np.ndarray | None) -> None:
+        for key in FRAME_KEYS:
+            if key in obs:
+                self.obs.setdefault(key, []).append(obs[key])
+        if a is None:  # the final frame: a zero-motion action that keeps the gripper as it is
+            a = np.zeros((state["robot_obs"].shape[0], 7))
+            a[:, 6] = state["robot_obs"][:, S.GRIP_ACTION]
+        rel = np.asarray(a, dtype=np.float64)
+        self.rel.append(rel)
+        self.abs.append(absolute_actions(state["robot_obs"], rel))
+
+    def cut(self, results: list[ChainRollout]) -> None:
+        """Each chain's frames up to its last success (frame 0 only if none), ending in a zero-motion action."""
+        stacked = {key: np.stack(v, 1) for key, v in self.obs.items()}  # (N, T+1, ...)
+        rel, ab = np.stack(self.rel, 1), np.stack(self.abs, 1)  # (N, T+1, 7)
         for i, r in enumerate(results):
             end = r.success_frames[-1] if r.success_frames else 0
             r.frames = {key: v[i, : end + 1] for key, v in stacked.items()}
             r.rel_actions = rel[i, : end + 1].copy()
             r.actions = ab[i, : end + 1].copy()
-            r.rel_actions[end, :6] = 0.0  # the episode's last frame: a zero-motion action
+            r.rel_actions[end, :6] = 0.0
             r.actions[end] = absolute_actions(
                 r.frames["robot_obs"][end : end + 1].astype(np.float64), r.rel_actions[end : end + 1]
             )[0]
-    return results
