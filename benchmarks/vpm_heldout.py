@@ -24,6 +24,7 @@ import argparse
 import json
 import time
 
+import numpy as np
 import torch
 
 
@@ -64,7 +65,8 @@ def main() -> None:
         n = min(args.windows, len(ds))
         # training windows spread over the cache (its first ones are a single episode); held-out ones from the start
         idx = [round(i * (len(ds) - 1) / max(n - 1, 1)) for i in range(n)] if split == "training" else list(range(n))
-        batch = collate_latents([ds[i] for i in idx])
+        items = [bank_items[i] for i in idx] if split == "training" else [ds[i] for i in idx]
+        batch = collate_latents(items)
         x0 = batch["latents"].float()  # (N, F, C, h, w)
         cond = cond_from_batch(batch, torch.device("cpu"))
         g = torch.Generator().manual_seed(args.seed)
@@ -77,7 +79,6 @@ def main() -> None:
                 for k in steps:
                     sigmas = karras_sigmas(k, c.sigma_min, smax)
                     preds[f"ode{k}@{smax:g}"] = sample_with_fixed_noise(vpm, cond, sigmas, smax * x_T)
-        items = [ds[i] for i in idx]
         preds["nearest_motion"] = nearest_motion(items, bank_items, same_split=split == "training")
         m = latent_metrics(preds, x0)  # future frames 1..F−1, plus copy_first_frame
         row = {"windows": n, "copy_first": round(m.pop("copy_first_frame")["l1"], 5)}
@@ -89,14 +90,17 @@ def main() -> None:
 def nearest_motion(items: list[dict], bank: list[dict], same_split: bool) -> torch.Tensor:
     """(N, F, C, h, w): each window's first frame plus the motion of its nearest same-task bank window."""
     first = torch.stack([b["latents"][0].float() for b in bank])  # (M, C, h, w)
+    tasks = np.array([b["task"] for b in bank])
+    episodes = np.array([int(b["episode"]) for b in bank])
     preds = []
     for it in items:
         x = it["latents"].float()  # (F, C, h, w)
-        ok = torch.tensor([b["task"] == it["task"] for b in bank])
-        if same_split:  # overlapping windows of the same episode would be copies of the truth
-            ok &= torch.tensor([int(b["episode"]) != int(it["episode"]) for b in bank])
+        # on the bank's own split, overlapping windows of the same episode would be copies of the truth
+        other = episodes != int(it["episode"]) if same_split else np.ones(len(bank), bool)
+        ok = other & (tasks == it["task"])
         if not ok.any():  # a task the bank lacks: the nearest first frame of any task (still another episode)
-            ok = torch.tensor([not same_split or int(b["episode"]) != int(it["episode"]) for b in bank])
+            ok = other
+        ok = torch.from_numpy(ok)
         d = (first - x[0]).abs().flatten(1).mean(1).masked_fill(~ok, float("inf"))  # (M,)
         nb = bank[int(d.argmin())]["latents"].float()
         preds.append(x[:1] + (nb - nb[:1]))  # (F, C, h, w)

@@ -1,4 +1,4 @@
-"""The logic inside benchmark scripts that is not a timing: windows and the closed-loop controller of the ceiling."""
+"""The logic inside benchmark scripts that is not a timing: the ceiling's windows and controller, nearest_motion."""
 
 import importlib.util
 from pathlib import Path

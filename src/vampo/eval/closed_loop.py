@@ -31,7 +31,7 @@ class Controller(Protocol):
         """Action chunks (N, K, 7) for the envs in `mask` (rows outside it may be anything)."""
 
 
-Observer = Callable[[Mapping[str, np.ndarray], Mapping[str, np.ndarray], "np.ndarray | None"], None]
+Observer = Callable[[Mapping[str, np.ndarray], Mapping[str, np.ndarray], np.ndarray | None], None]
 
 
 @dataclass

@@ -63,7 +63,7 @@ def run_expert_chains(
     results = []
     for r in out.chains:
         done_at = np.cumsum(r.steps[: r.completed]).tolist()  # an env is active from t = 0 until its chain ends
-        results.append(ChainRollout(r.scene, r.chain, r.completed, [int(t) for t in done_at]))
+        results.append(ChainRollout(r.scene, r.chain, r.completed, done_at))
     if recorder is not None:
         recorder.cut(results)
     return results
