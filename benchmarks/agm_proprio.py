@@ -52,8 +52,8 @@ def main() -> None:
     train, val = open_latents(args.latents, "agm_proprio"), open_latents(args.heldout_latents, "agm_proprio")
     n_train, n_val = (min(96, len(train)), min(32, len(val))) if args.quick else (len(train), len(val))
     t0 = time.perf_counter()
-    tr = extract_features(extractor, train, n_train, 16, seed=0, progress=False)
-    va = extract_features(extractor, val, n_val, 16, seed=1, progress=False)
+    tr = extract_features(extractor, train, list(range(n_train)), 16, seed=0, progress=False)
+    va = extract_features(extractor, val, list(range(n_val)), 16, seed=1, progress=False)
     feature_s = time.perf_counter() - t0
     mean_chunk = tr.actions.mean(0)
 

@@ -34,6 +34,22 @@ def test_video_former_temporal_mixing_is_real():
     assert not torch.allclose(oa[:, 2], ob[:, 2])
 
 
+def test_token_position_embedding_makes_the_former_see_where_a_feature_is():
+    """Without it the perceiver's cross-attention is a set function of a frame's tokens: permuting them leaves
+    the output unchanged; with `num_tokens` the same features at other positions give other tokens."""
+    torch.manual_seed(0)
+    a = torch.randn(1, 3, 5, 8)
+    perm = a[:, :, torch.tensor([4, 2, 0, 1, 3])]  # the same features, at other positions
+    plain = VideoFormer(VideoFormerConfig(input_dim=8, num_frames=3)).eval()
+    placed = VideoFormer(VideoFormerConfig(input_dim=8, num_frames=3, num_tokens=5)).eval()
+    with torch.no_grad():
+        torch.testing.assert_close(plain(a), plain(perm))
+        assert not torch.allclose(placed(a), placed(perm), atol=1e-4)
+    assert placed.token_pos_emb.std() > 0  # initialised like the other embeddings (init_weights), not zeros
+    with pytest.raises(ValueError, match="position embeddings for 5 tokens, got 4"):
+        placed(torch.randn(1, 3, 4, 8))
+
+
 def test_vpp_shapes_on_meta():
     with torch.device("meta"):
         vf = VideoFormer(VPP_POLICY.video_former)

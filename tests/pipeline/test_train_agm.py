@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
+import pytest
 import torch
 from safetensors.torch import load_file
 
@@ -58,7 +61,7 @@ def test_feature_cache_matches_the_vpm_and_init_copies_the_heads(tmp_path):
     vpm = _vpm_and_cache(tmp_path, 6)
     ds = LatentDataset(tmp_path / "c")
     policy = VideoActionPolicy(vpm, TINY_POLICY)
-    cache = extract_features(policy, ds, 5, batch_size=3, seed=7, progress=False)
+    cache = extract_features(policy, ds, list(range(5)), batch_size=3, seed=7, progress=False)
     assert cache.tokens.shape[0] == cache.goal.shape[0] == cache.actions.shape[0] == 5
     assert cache.tokens.dtype == torch.float16
     # Batch 2 of the cache (windows 3, 4) is the VPM's first step with generator seed (7, start index 3).
@@ -75,6 +78,12 @@ def test_feature_cache_matches_the_vpm_and_init_copies_the_heads(tmp_path):
     fresh = VideoActionPolicy.from_pretrained(tmp_path / "a" / "policy").agm.net
     robot = torch.stack([ds[j]["robot_obs"].double() for j in range(4)])  # the 4 training windows (2 held out)
     torch.testing.assert_close(fresh.proprio_mean, robot.mean(0).float())  # a fresh head standardises by its data
+    strided = replace(base, window_stride=2, loop=LoopConfig(steps=1, **loop))
+    train_agm(strided, tmp_path / "s", progress=False)  # trains on windows 0 and 2 of the 4
+    fresh2 = VideoActionPolicy.from_pretrained(tmp_path / "s" / "policy").agm.net
+    torch.testing.assert_close(fresh2.proprio_mean, robot[[0, 2]].mean(0).float())
+    with pytest.raises(ValueError, match="window_stride"):
+        train_agm(replace(base, window_stride=0), tmp_path / "z", progress=False)
     # lr 0: the run's heads are exactly those of the policy it was started from.
     again = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, max_windows=3,
                            init=str(tmp_path / "a" / "policy"), loop=LoopConfig(steps=1, lr=0.0, **loop))  # fmt: skip

@@ -184,6 +184,10 @@ class VideoFormerConfig:
     depth: int = 2
     # FFN expansion.
     ff_mult: int = 4
+    # Feature tokens N per frame that get a learned position embedding; 0 = none, as in VPP's Video Former,
+    # whose cross-attention then sees a frame's tokens as an unordered set: where things are must be read
+    # from the features themselves.
+    num_tokens: int = 0
 
 
 # ------------------------------------------------------------------------------------------------ AGM

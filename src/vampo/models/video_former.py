@@ -49,6 +49,8 @@ class VideoFormer(nn.Module):
         )
         self.time_emb = nn.Parameter(torch.zeros(cfg.num_frames, 1, cfg.dim))  # (F, 1, D)
         self.latents = nn.Parameter(torch.zeros(cfg.num_latents, cfg.dim))  # (L, D)
+        # (N, D): which token of the frame (camera, row, column) a feature came from; None = an unordered set
+        self.token_pos_emb = nn.Parameter(torch.zeros(cfg.num_tokens, cfg.dim)) if cfg.num_tokens else None
         self.layers = nn.ModuleList(_Layer(cfg) for _ in range(cfg.depth))
         self.norm_out = nn.LayerNorm(cfg.dim)
         init_weights(self)
@@ -60,6 +62,10 @@ class VideoFormer(nn.Module):
         if f > self.cfg.num_frames:
             raise ValueError(f"Video Former has a time embedding for {self.cfg.num_frames} frames, got {f}")
         x = self.proj_in(tokens) + self.time_emb[:f]  # (B, F, N, D)
+        if self.token_pos_emb is not None:
+            if n != self.cfg.num_tokens:
+                raise ValueError(f"Video Former has position embeddings for {self.cfg.num_tokens} tokens, got {n}")
+            x = x + self.token_pos_emb
         x = x.reshape(b * f, n, self.cfg.dim)  # (B·F, N, D)
         lat = (self.latents[None] + self.time_emb[:f]).repeat(b, 1, 1)  # (B·F, L, D)
         for layer in self.layers:

@@ -54,6 +54,10 @@ class TrainAGMConfig:
     feature_cache: bool = True
     # Train on the first N windows of `latents` only (0 = all); the demo's AGM retrain uses a subset.
     max_windows: int = 0
+    # Train on every k-th of those windows. Cached windows start every 4 frames and overlap by 7 of 8, so a
+    # stride keeps every episode's variety at 1/k of the feature cache's RAM (0.79 MB per tiny window: 1000
+    # episodes' 32 k windows need 25 GB at k = 1, 8.5 GB at k = 3).
+    window_stride: int = 1
     # Snap the executed gripper action to ±1 (CALVIN's binary gripper); None keeps the preset's. MetaWorld's
     # experts grip with partial effort, so its data wants False (docs/metaworld.md).
     binarize_gripper: bool | None = None
@@ -103,22 +107,34 @@ class FeatureCache:
 
 @torch.no_grad()
 def extract_features(
-    policy: VideoActionPolicy, dataset: Dataset, n: int, batch_size: int, seed: int, progress: bool = True
+    policy: VideoActionPolicy,
+    dataset: Dataset,
+    indices: list[int],
+    batch_size: int,
+    seed: int,
+    progress: bool = True,
 ) -> FeatureCache:
-    """Features of windows 0..n−1, batch i drawn with generator seed (seed, i): the same cache on every run."""
+    """Features of windows `indices` (cache row r = window indices[r]); the batch at row i is drawn with
+    generator seed (seed, i): the same cache on every run."""
     device = policy._device()
-    toks, goals, acts, props = [], [], [], []
-    starts = range(0, n, batch_size)
+    toks: Tensor | None = None  # (N, F, T, C), allocated once: a list + cat would need twice the RAM
+    goals, acts, props = [], [], []
+    starts = range(0, len(indices), batch_size)
     for i in tqdm(starts, desc="first-step features", disable=not progress, dynamic_ncols=True):
-        items = [dataset[j] for j in range(i, min(n, i + batch_size))]
+        items = [dataset[j] for j in indices[i : i + batch_size]]
         first, tokens, goal, actions, proprio = _inputs(policy, items, device)
         g = torch.Generator(device=device).manual_seed(seed * 1_000_003 + i)
-        toks.append(policy.features(first, tokens, g).to("cpu", torch.float16))  # (b, F, T, C)
+        feats = policy.features(first, tokens, g)  # (b, F, T, C)
+        if toks is None:
+            toks = torch.empty((len(indices), *feats.shape[1:]), dtype=torch.float16)
+        toks[i : i + len(items)] = feats.to("cpu", torch.float16)
         goals.append(goal.float().cpu())
         acts.append(actions.cpu())
         if proprio is not None:
             props.append(proprio.cpu())
-    return FeatureCache(torch.cat(toks), torch.cat(goals), torch.cat(acts), torch.cat(props) if props else None)
+    if toks is None:
+        raise ValueError("extract_features got no windows to extract")
+    return FeatureCache(toks, torch.cat(goals), torch.cat(acts), torch.cat(props) if props else None)
 
 
 @torch.no_grad()
@@ -131,10 +147,10 @@ def heldout_action_mse(policy: VideoActionPolicy, dataset: Dataset, indices: lis
     return float(((pred - actions) ** 2).mean())
 
 
-def proprio_of(dataset: Dataset, n: int) -> Tensor:
-    """`robot_obs` (n, 15) of windows 0..n−1 (the statistics a fresh head standardises proprioception by)."""
+def proprio_of(dataset: Dataset, indices: list[int]) -> Tensor:
+    """`robot_obs` (n, 15) of windows `indices` (the statistics a fresh head standardises proprioception by)."""
     rows = []
-    for j in range(n):
+    for j in indices:
         item = dataset[j]
         if "robot_obs" not in item:
             raise ValueError(f"latent cache window {j} has no 'robot_obs', which this policy's AGM reads; re-encode it")
@@ -184,6 +200,9 @@ def train_agm(
         raise ValueError(f"train-agm config key 'max_windows' must be >= 0, got {cfg.max_windows}")
     if cfg.max_windows:
         train_n = min(train_n, cfg.max_windows)
+    if cfg.window_stride < 1:
+        raise ValueError(f"train-agm config key 'window_stride' must be >= 1, got {cfg.window_stride}")
+    train_idx = list(range(0, train_n, cfg.window_stride))
     vpm = VideoPredictionModel.from_pretrained(cfg.vpm).to(device).requires_grad_(False)
     policy = build_policy(cfg, vpm, device)
     heads = _Heads(policy)
@@ -193,21 +212,21 @@ def train_agm(
         if cfg.loop.threads:
             torch.set_num_threads(cfg.loop.threads)
         try:
-            cache = extract_features(policy, dataset, train_n, cfg.loop.batch_size, cfg.loop.seed, progress)
+            cache = extract_features(policy, dataset, train_idx, cfg.loop.batch_size, cfg.loop.seed, progress)
         finally:
             torch.set_num_threads(threads)
     if policy.uses_proprio and cfg.init is None:  # a fresh head standardises proprioception by its own data
-        policy.agm.set_proprio_stats(cache.proprio if cache is not None else proprio_of(dataset, train_n))
+        policy.agm.set_proprio_stats(cache.proprio if cache is not None else proprio_of(dataset, train_idx))
 
     def step(i: int, g: torch.Generator):
-        idx = sample_indices(train_n, cfg.loop.batch_size, g)
+        rows = sample_indices(len(train_idx), cfg.loop.batch_size, g)
         if cache is not None:
-            j = torch.tensor(idx)
+            j = torch.tensor(rows)
             feats = cache.tokens[j].to(device).float()  # (b, F, T, C)
             goal, actions = cache.goal[j].to(device), cache.actions[j].to(device)
             proprio = None if cache.proprio is None else cache.proprio[j]
             return policy.agm.loss(actions, policy.agm_cond(feats, goal, proprio), g), {}, actions.shape[0]
-        first, tokens, goal, actions, proprio = _inputs(policy, [dataset[j] for j in idx], device)
+        first, tokens, goal, actions, proprio = _inputs(policy, [dataset[train_idx[r]] for r in rows], device)
         return policy.loss(first, tokens, goal, actions, g, proprio=proprio), {}, actions.shape[0]
 
     @torch.no_grad()
