@@ -56,7 +56,7 @@ class TrainAGMConfig:
     max_windows: int = 0
     # Train on every k-th of those windows. Cached windows start every 4 frames and overlap by 7 of 8, so a
     # stride keeps every episode's variety at 1/k of the feature cache's RAM (0.79 MB per tiny window: 1000
-    # episodes' 32 k windows need 25 GB at k = 1, 8.5 GB at k = 3).
+    # episodes' 32 k windows need 25 GB at k = 1, 8.4 GB at k = 3).
     window_stride: int = 1
     # Snap the executed gripper action to ±1 (CALVIN's binary gripper); None keeps the preset's. MetaWorld's
     # experts grip with partial effort, so its data wants False (docs/metaworld.md).
@@ -116,6 +116,8 @@ def extract_features(
 ) -> FeatureCache:
     """Features of windows `indices` (cache row r = window indices[r]); the batch at row i is drawn with
     generator seed (seed, i): the same cache on every run."""
+    if not indices:
+        raise ValueError("extract_features got no windows to extract")
     device = policy._device()
     toks: Tensor | None = None  # (N, F, T, C), allocated once: a list + cat would need twice the RAM
     goals, acts, props = [], [], []
@@ -132,8 +134,7 @@ def extract_features(
         acts.append(actions.cpu())
         if proprio is not None:
             props.append(proprio.cpu())
-    if toks is None:
-        raise ValueError("extract_features got no windows to extract")
+    assert toks is not None  # indices is non-empty
     return FeatureCache(toks, torch.cat(goals), torch.cat(acts), torch.cat(props) if props else None)
 
 
