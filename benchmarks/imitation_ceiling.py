@@ -1,11 +1,15 @@
 """How many subtasks can behaviour cloning finish at all, given this many demonstrations? A privileged ceiling.
 
-An MLP reads the simulator's true state (`robot_obs` 15 + `scene_obs` 24 + a task one-hot) — everything a
-vision policy has to recover from pixels — and is trained with MSE to output the expert's next K relative
-actions (the AGM's chunk). It is then run closed loop, one subtask per episode, from `--per-task` start states
-per task in each scene (`vampo.envs.tabletop.chains.start_state_for_task`, CALVIN's 360-step limit, gripper
-snapped to ±1 as `binarize_gripper` does). No image policy trained on the same demonstrations can be expected
-to beat this number; on the 48-episode split the shipped policy is trained on, it is 1–2 %.
+An MLP reads the simulator's true state (`robot_obs` 15 + `scene_obs` 24 + a task one-hot) and the scene
+variant's fixture coordinates (10: cabinet, drawer, button, LED, switch, bulb) — everything a vision policy has
+to recover from pixels — and is trained with MSE to output the expert's next K relative actions (the AGM's
+chunk). `scene_obs` says how far the drawer, lid and switch have moved, not where the variant put them (the
+button lies at x = 0.10 in A, −0.10 in B, 0.25 in C): without the coordinates (`--no-layout`) the MLP cannot find
+a fixture, and at 1000 episodes finishes no drawer, LED or bulb subtask in scene A instead of 6 of 6 LEDs.
+It is then run closed loop, one subtask per episode, from `--per-task` start states per task in each scene
+(`vampo.envs.tabletop.chains.start_state_for_task`, CALVIN's 360-step limit, gripper snapped to ±1 as
+`binarize_gripper` does). No image policy trained on the same demonstrations can be expected to beat this
+number; on the 48-episode split the shipped policy is trained on, it is 4 % in scene A and 1 % in D.
 `--policy shipped,PATH` runs image policies (`VideoActionPolicy` folders) from the SAME start states.
 
     vampo data generate --out runs/data --episodes 48 --seed 0
@@ -29,8 +33,33 @@ import torch
 from torch import nn
 
 
-def load_windows(split: str, chunk: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """(X (N, 15 + 24 + 33), Y (N, chunk·7), annotation index (N,), annotations) from a CALVIN-layout split.
+def layout_features(scene: str) -> np.ndarray:
+    """(10,) where a scene variant put its fixtures: cabinet x, drawer x, button, LED, switch x0 and y, bulb (x, y)."""
+    from vampo.envs.tabletop.scene import SCENES
+
+    lay = SCENES[scene]
+    return np.array([lay.cabinet_x, lay.drawer_x, *lay.button_xy, *lay.led_xy, lay.switch_x0, lay.switch_y,
+                     *lay.bulb_xy], np.float32)  # fmt: skip
+
+
+def annotation_scenes(split: str, starts: np.ndarray) -> list[str]:
+    """The scene variant of the episode holding each annotation start frame (from `vampo data generate`'s
+    generation_state.json: its scene_info.npy, like CALVIN's, keeps only one frame range per scene)."""
+    from pathlib import Path
+
+    path = Path(split) / "generation_state.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: needed for each episode's scene variant (a split from `vampo data generate`)")
+    st = json.loads(path.read_text())
+    eps, scenes = np.asarray(st["episodes"]), st["scenes"]  # (E, 2) first/last frame, (E,)
+    k = np.searchsorted(eps[:, 0], starts, side="right") - 1
+    if (k < 0).any() or (starts > eps[np.maximum(k, 0), 1]).any():
+        raise ValueError(f"{path}: an annotation starts outside every episode")
+    return [scenes[i] for i in k]
+
+
+def load_windows(split: str, chunk: int, layout: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """(X (N, 15 + 24 + 33 [+ 10]), Y (N, chunk·7), annotation index (N,), annotations) from a CALVIN-layout split.
 
     Every frame of every annotated subtask is one window; its chunk repeats the subtask's last action at the end.
     """
@@ -38,6 +67,7 @@ def load_windows(split: str, chunk: int) -> tuple[np.ndarray, np.ndarray, np.nda
     from vampo.envs.tabletop.tasks import TASK_INDEX, TASKS
 
     ann = load_annotations(split)
+    scenes = annotation_scenes(split, np.asarray(ann["indx"])[:, 0]) if layout else None
     X, Y, A = [], [], []
     for j, ((s, e), task) in enumerate(zip(ann["indx"], ann["task"], strict=True)):
         if task not in TASK_INDEX:
@@ -49,7 +79,10 @@ def load_windows(split: str, chunk: int) -> tuple[np.ndarray, np.ndarray, np.nda
         onehot = np.zeros((len(fr), len(TASKS)), np.float32)
         onehot[:, TASK_INDEX[task]] = 1
         idx = np.minimum(np.arange(len(fr))[:, None] + np.arange(chunk)[None], len(fr) - 1)  # (T, K)
-        X.append(np.concatenate([robot, scene, onehot], 1))
+        parts = [robot, scene, onehot]
+        if scenes is not None:
+            parts.append(np.broadcast_to(layout_features(scenes[j]), (len(fr), 10)))
+        X.append(np.concatenate(parts, 1))
         Y.append(act[idx].reshape(len(fr), -1))  # (T, K·7)
         A.append(np.full(len(fr), j))
     return np.concatenate(X, dtype=np.float32), np.concatenate(Y, dtype=np.float32), np.concatenate(A), len(ann["task"])
@@ -58,11 +91,15 @@ def load_windows(split: str, chunk: int) -> tuple[np.ndarray, np.ndarray, np.nda
 class StateController:
     """Closed-loop controller of the MLP: the true state and the task in, the first `execute` actions out."""
 
-    def __init__(self, net: nn.Module, mu: torch.Tensor, sd: torch.Tensor, chunk: int, execute: int, n: int):
+    def __init__(self, net: nn.Module, mu: torch.Tensor, sd: torch.Tensor, chunk: int, execute: int,
+                 scenes: list[str], layout: bool = True):  # fmt: skip
         from vampo.envs.tabletop.tasks import TASKS
 
         self.net, self.mu, self.sd, self.chunk, self.execute = net, mu, sd, chunk, execute
-        self.onehot = np.zeros((n, len(TASKS)), np.float32)
+        self.onehot = np.zeros((len(scenes), len(TASKS)), np.float32)
+        self.layout = (
+            np.stack([layout_features(s) for s in scenes]) if layout else np.zeros((len(scenes), 0), np.float32)
+        )
 
     def begin(self, state, tasks, mask):
         from vampo.envs.tabletop.tasks import task_id
@@ -72,7 +109,7 @@ class StateController:
             self.onehot[i, task_id(tasks[i])] = 1
 
     def act(self, obs, state, mask):
-        x = np.concatenate([state["robot_obs"], state["scene_obs"], self.onehot], 1)
+        x = np.concatenate([state["robot_obs"], state["scene_obs"], self.onehot, self.layout], 1)
         with torch.no_grad():
             y = self.net((torch.as_tensor(x, dtype=torch.float32) - self.mu) / self.sd).numpy()
         y = y.reshape(len(x), self.chunk, 7)  # (N, K, 7)
@@ -94,6 +131,11 @@ def main() -> None:
     ap.add_argument("--policy", default="", help="comma-separated image policies to run too: shipped or folders")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument(
+        "--no-layout",
+        action="store_true",
+        help="hide the fixture coordinates (the MLP then cannot tell scene variants apart: the pre-2026-12-15 numbers)",
+    )
     ap.add_argument("--quick", action="store_true", help="500 steps, 1 start per task, scene A (numbers mean little)")
     args = ap.parse_args()
     if args.quick:
@@ -108,7 +150,7 @@ def main() -> None:
     from vampo.eval.closed_loop import run_chains
 
     t0 = time.time()
-    X, Y, A, n_ann = load_windows(args.data, args.chunk)
+    X, Y, A, n_ann = load_windows(args.data, args.chunk, layout=not args.no_layout)
     held = A >= int(0.9 * n_ann)  # the last 10 % of annotations: held-out subtasks, not held-out frames
     X, Y = torch.as_tensor(X), torch.as_tensor(Y)
     mu, sd = X[~held].mean(0), X[~held].std(0).clamp_min(1e-3)  # constant inputs (unused one-hots) stay finite
@@ -134,14 +176,17 @@ def main() -> None:
     train_s = time.time() - t0
 
     def run(make_ctrl, seqs) -> tuple[float, dict[str, float]]:
-        res = run_chains(make_ctrl(len(seqs)), seqs, max_steps=360, progress=False)  # both controllers act without grad
+        # both controllers act without grad
+        res = run_chains(make_ctrl([s for s, _, _ in seqs]), seqs, max_steps=360, progress=False)
         done = [r.completed for r in res.chains]
         cat: dict[str, list[int]] = defaultdict(list)
         for (_, _, chain), d in zip(seqs, done, strict=True):
             cat[CATEGORY_OF[chain[0]]].append(d)
         return round(float(np.mean(done)), 3), {c: round(float(np.mean(v)), 3) for c, v in sorted(cat.items())}
 
-    controllers = {"state_mlp": lambda n: StateController(net, mu, sd, args.chunk, args.execute, n)}
+    controllers = {
+        "state_mlp": lambda sc: StateController(net, mu, sd, args.chunk, args.execute, sc, not args.no_layout)
+    }
     if args.policy:
         from vampo.data.text import SentenceEncoder
         from vampo.eval.closed_loop import PolicyController
@@ -150,7 +195,9 @@ def main() -> None:
         encoder = SentenceEncoder()
         for name in args.policy.split(","):
             pol = load_policy(name)
-            controllers[name] = lambda n, pol=pol: PolicyController(pol, n, encoder, pol.cfg.cameras, seed=args.seed)
+            controllers[name] = lambda sc, pol=pol: PolicyController(
+                pol, len(sc), encoder, pol.cfg.cameras, seed=args.seed
+            )
     rng = np.random.default_rng(args.seed)
     results: dict[str, dict[str, dict]] = {name: {"subtask_success": {}, "per_category": {}} for name in controllers}
     for scene in args.scenes.split(","):
@@ -162,7 +209,7 @@ def main() -> None:
     mlp = results.pop("state_mlp")
     print(json.dumps({
         "benchmark": "imitation_ceiling", "data": args.data, "annotations": n_ann, "windows": int(len(X)),
-        "heldout_windows": int(held.sum()), "steps": args.steps, "execute": args.execute,
+        "heldout_windows": int(held.sum()), "layout": not args.no_layout, "steps": args.steps, "execute": args.execute,
         "heldout_mse": round(val_mse, 4), "mean_guess_mse": round(guess_mse, 4),
         "episodes_per_scene_task": args.per_task, **mlp, "policies": results,
         "train_s": round(train_s, 1), "wall_s": round(time.time() - t0, 1),

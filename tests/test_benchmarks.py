@@ -1,12 +1,15 @@
-"""The logic inside benchmark scripts that is not a timing: the ceiling's windows and controller, nearest_motion."""
+"""The logic inside benchmark scripts that is not a timing: the ceiling's windows, layout and controller, the
+budget benchmark's state head, nearest_motion."""
 
 import importlib.util
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from vampo.data.calvin import CalvinWriter
+from vampo.envs.tabletop.scene import SCENES
 from vampo.envs.tabletop.tasks import TASK_INDEX, TASKS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,7 +51,7 @@ def _split(tmp_path: Path) -> tuple[Path, dict[str, np.ndarray]]:
 def test_ceiling_windows_are_state_task_and_clamped_chunks(tmp_path):
     ceiling = _script("imitation_ceiling")
     split, ep = _split(tmp_path)
-    X, Y, A, n_ann = ceiling.load_windows(str(split), chunk=3)
+    X, Y, A, n_ann = ceiling.load_windows(str(split), chunk=3, layout=False)
     assert n_ann == 2 and X.dtype == Y.dtype == np.float32
     assert X.shape == (5 + 4, 15 + 24 + len(TASKS)) and Y.shape == (9, 3 * 7)
     assert A.tolist() == [0] * 5 + [1] * 4
@@ -60,19 +63,56 @@ def test_ceiling_windows_are_state_task_and_clamped_chunks(tmp_path):
     np.testing.assert_allclose(Y[row].reshape(3, 7), ep["rel_actions"][[7, 8, 8]], rtol=1e-6)
     # a chunk never crosses into the next subtask: frame 4 is the first subtask's last
     np.testing.assert_allclose(Y[4].reshape(3, 7), ep["rel_actions"][[4, 4, 4]], rtol=1e-6)
+    # with the layout (default), every window also carries where its episode's scene variant put the fixtures
+    XL, YL, _, _ = ceiling.load_windows(str(split), chunk=3)
+    np.testing.assert_array_equal(XL[:, : X.shape[1]], X)
+    np.testing.assert_array_equal(YL, Y)
+    np.testing.assert_array_equal(XL[:, X.shape[1] :], np.tile(ceiling.layout_features("A"), (9, 1)))
+
+
+def test_layout_features_tell_scene_variants_apart():
+    ceiling = _script("imitation_ceiling")
+    feats = {s: ceiling.layout_features(s) for s in "ABCD"}
+    assert all(f.shape == (10,) for f in feats.values())
+    assert len({f.tobytes() for f in feats.values()}) == 4
+    assert tuple(feats["A"][2:4]) == pytest.approx(SCENES["A"].button_xy)
 
 
 def test_ceiling_controller_executes_a_prefix_with_a_binary_gripper():
     ceiling = _script("imitation_ceiling")
     d = 15 + 24 + len(TASKS)
     net = torch.nn.Linear(d, 4 * 7)
-    ctrl = ceiling.StateController(net, torch.zeros(d), torch.ones(d), chunk=4, execute=2, n=3)
+    ctrl = ceiling.StateController(net, torch.zeros(d), torch.ones(d), chunk=4, execute=2, scenes=["A"] * 3,
+                                   layout=False)  # fmt: skip
     ctrl.begin(None, ["open_drawer", None, "turn_on_led"], np.array([True, False, True]))
     assert ctrl.onehot[0, TASK_INDEX["open_drawer"]] == 1 and ctrl.onehot[1].sum() == 0
     state = {"robot_obs": np.ones((3, 15)), "scene_obs": np.zeros((3, 24))}
     a = ctrl.act(None, state, np.ones(3, bool))
     assert a.shape == (3, 2, 7)
     assert set(np.unique(a[..., 6])) <= {-1.0, 1.0}
+    # with the layout the net reads 10 more inputs: the scene variant's fixture coordinates
+    net = torch.nn.Linear(d + 10, 4 * 7)
+    ctrl = ceiling.StateController(net, torch.zeros(d + 10), torch.ones(d + 10), 4, 2, scenes=["A", "B", "D"])
+    ctrl.begin(None, ["open_drawer"] * 3, np.ones(3, bool))
+    assert ctrl.act(None, state, np.ones(3, bool)).shape == (3, 2, 7)
+    np.testing.assert_array_equal(ctrl.layout[2], ceiling.layout_features("D"))
+
+
+def test_budget_head_trains_on_state_and_acts_in_closed_loop_shapes():
+    budget = _script("agm_budget")
+    n = 6
+    state, robot = torch.randn(n, 10 + 24), torch.randn(n, 15)
+    head = budget.StateHead(state, robot)
+    goal = torch.randn(n, 384)
+    loss = head.agm.loss(torch.rand(n, 10, 7) * 2 - 1, head.cond(state, goal, robot))
+    loss.backward()
+    assert torch.isfinite(loss) and head.token.weight.grad is not None
+    torch.testing.assert_close(head.mu, state.mean(0))
+    ctrl = budget.HeadController(head, ["A", "D"], _Encoder(), seed=0)
+    ctrl.begin(None, ["turn_on_led", "open_drawer"], np.array([True, True]))
+    a = ctrl.act(None, {"robot_obs": np.zeros((2, 15)), "scene_obs": np.zeros((2, 24))}, np.ones(2, bool))
+    assert a.shape == (2, 10, 7) and set(np.unique(a[..., 6])) <= {-1.0, 1.0}
+    assert np.abs(a).max() <= 1.0
 
 
 def test_nearest_motion_takes_the_same_task_window_of_another_episode():

@@ -52,6 +52,10 @@ def test_train_agm_and_resume(tmp_path):
     wb = load_file(str(tmp_path / "b" / "checkpoint" / "weights.safetensors"))
     assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
     assert not any(k.startswith("vpm") for k in wa)
+    # without --resume a folder holding a checkpoint is refused before the VPM is even loaded (feature
+    # extraction takes minutes at scale): an empty vpm path would fail later with another message
+    with pytest.raises(ValueError, match="already holds a checkpoint; pass --resume"):
+        train_agm(replace(cfg(2), vpm=str(tmp_path / "missing")), tmp_path / "b")
 
 
 def test_feature_cache_matches_the_vpm_and_init_copies_the_heads(tmp_path):

@@ -167,6 +167,12 @@ def train_loop(
         torch.set_num_threads(prev_threads)
 
 
+def check_run_folder(out: str | Path, resume: bool) -> None:
+    """Refuse to start over a run folder that holds a checkpoint unless resuming (call it before slow setup)."""
+    if not resume and (Path(out) / CHECKPOINT).exists():
+        raise ValueError(f"{out} already holds a checkpoint; pass --resume to continue it or pick a new --out")
+
+
 def _train_loop(loop, module, params, step_fn, out, run_cfg, resume, desc, eval_fn, eval_every) -> dict[str, float]:
     device = next(module.parameters()).device
     if loop.mixed_precision not in ("no", "bf16"):
@@ -179,8 +185,7 @@ def _train_loop(loop, module, params, step_fn, out, run_cfg, resume, desc, eval_
             log.info("resumed %s from step %d", out, start)
         else:
             log.warning("--resume given but %s has no checkpoint; starting from step 0", out)
-    elif (out / CHECKPOINT).exists():
-        raise ValueError(f"{out} already holds a checkpoint; pass --resume to continue it or pick a new --out")
+    check_run_folder(out, resume)
     runlog = RunLog(out, run_cfg, tensorboard=loop.tensorboard)
     runlog.truncate_after(start)
     last: dict[str, float] = {}

@@ -22,7 +22,7 @@ from tqdm.auto import tqdm
 from vampo.models.policy import VideoActionPolicy
 from vampo.models.presets import policy_preset
 from vampo.models.text import build_text_encoder
-from vampo.models.training import LoopConfig, pick_device, sample_indices, train_loop
+from vampo.models.training import LoopConfig, check_run_folder, pick_device, sample_indices, train_loop
 from vampo.models.vpm import VideoPredictionModel
 
 log = logging.getLogger(__name__)
@@ -204,6 +204,7 @@ def train_agm(
     if cfg.window_stride < 1:
         raise ValueError(f"train-agm config key 'window_stride' must be >= 1, got {cfg.window_stride}")
     train_idx = list(range(0, train_n, cfg.window_stride))
+    check_run_folder(out, resume)  # before the minutes of feature extraction, not after
     vpm = VideoPredictionModel.from_pretrained(cfg.vpm).to(device).requires_grad_(False)
     policy = build_policy(cfg, vpm, device)
     heads = _Heads(policy)
