@@ -8,7 +8,7 @@ proprioception `robot_obs`, as in the image policy. Each budget "steps:batch:lr"
 frame of the split (chunk K = 10) and runs it closed loop, one subtask per episode, from `--per-task` start
 states per task in scene `--scene` with the evaluation paraphrases (as `vampo evaluate`).
 
-    python benchmarks/agm_budget.py --data runs/data1000/training                      # 4 budgets, ≈ 12 min
+    python benchmarks/agm_budget.py --data runs/data1000/training                      # 4 budgets, ≈ 10 min
     python benchmarks/agm_budget.py --data runs/data1000/training --budgets 3000:16:3e-4  # the shipped recipe
 
 Prints one JSON line: per budget the samples seen (steps × batch), the final training loss, the success rate
@@ -80,7 +80,7 @@ class HeadController:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="a training split folder (from `vampo data generate`)")
-    ap.add_argument("--budgets", default="3000:16:3e-4,3000:16:1e-3,3000:64:1e-3,3000:256:1e-3",
+    ap.add_argument("--budgets", default="3000:16:3e-4,6000:16:1e-3,3000:64:1e-3,3000:256:1e-3",
                     help="comma-separated steps:batch:lr")  # fmt: skip
     ap.add_argument("--per-task", type=int, default=3, help="closed-loop start states per task")
     ap.add_argument("--scene", default="A", help="scene to evaluate in (training: A, B, C)")

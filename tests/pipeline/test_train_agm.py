@@ -53,7 +53,7 @@ def test_train_agm_and_resume(tmp_path):
     assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
     assert not any(k.startswith("vpm") for k in wa)
     # without --resume a folder holding a checkpoint is refused before the VPM is even loaded (feature
-    # extraction takes minutes at scale): an empty vpm path would fail later with another message
+    # extraction takes minutes at scale): the missing vpm folder would fail later with another message
     with pytest.raises(ValueError, match="already holds a checkpoint; pass --resume"):
         train_agm(replace(cfg(2), vpm=str(tmp_path / "missing")), tmp_path / "b")
 
