@@ -8,6 +8,7 @@ import torch.nn.functional as F
 
 from vampo.diffusion import hybrid_sample
 from vampo.models import VideoPredictionModel, camera_tokens, capture_features, feature_tokens, first_step
+from vampo.models.features import pool_features
 from vampo.models.presets import SVD_VPM, TINY_VPM
 from vampo.models.vpm import build_unet
 
@@ -68,6 +69,27 @@ def test_two_cameras_concatenate_along_tokens(tiny_vpm, make_cond):
         tok = camera_tokens(tiny_vpm, [cond["first_latent"], gripper], cond["text"], torch.Generator().manual_seed(0))
     assert tok.shape == (3, 8, 2 * 16 * 16, 96)
     assert feature_tokens(torch.zeros(3, 8, 96, 16, 16)).shape == (3, 8, 256, 96)
+
+
+def test_pooled_tokens_are_cell_means(tiny_vpm, make_cond):
+    """feature_pool p: token (cam, r, c) is the mean of the p × p cell at rows r·p…, columns c·p… of that map."""
+    feats = torch.randn(2, 3, 5, 8, 8)
+    pooled = pool_features(feats, 4)  # (2, 3, 5, 2, 2)
+    assert pooled.shape == (2, 3, 5, 2, 2)
+    torch.testing.assert_close(pooled[1, 2, :, 1, 0], feats[1, 2, :, 4:8, 0:4].mean(dim=(-2, -1)))
+    assert pool_features(feats, 1) is feats
+    with pytest.raises(ValueError, match="feature_pool 3 must be >= 1 and divide the 8×8 feature map"):
+        pool_features(feats, 3)
+    cond = make_cond(2)
+    gripper = torch.randn(2, 4, 16, 16)
+    with torch.no_grad():
+        full = camera_tokens(tiny_vpm, [cond["first_latent"], gripper], cond["text"], torch.Generator().manual_seed(0))
+        tok = camera_tokens(tiny_vpm, [cond["first_latent"], gripper], cond["text"], torch.Generator().manual_seed(0),
+                            pool=4)  # fmt: skip
+    assert tok.shape == (2, 8, 2 * 4 * 4, 96)
+    # the gripper camera's cell (row 3, column 1) = mean over its 16 × 16 map's rows 12–15, columns 4–7
+    grid = full[:, :, 256:].reshape(2, 8, 16, 16, 96)  # (B, F, h, w, C) of the second camera
+    torch.testing.assert_close(tok[:, :, 16 + 3 * 4 + 1], grid[:, :, 12:16, 4:8].mean(dim=(2, 3)))
 
 
 def test_no_capture_raises(tiny_vpm):

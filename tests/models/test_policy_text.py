@@ -3,13 +3,22 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
 from vampo.models import CLIPText, SentenceEmbeddingText, VideoActionPolicy, VideoPredictionModel
-from vampo.models.presets import TINY_POLICY, AGMConfig, ConditioningConfig, PolicyConfig, UNetConfig, VPMConfig
+from vampo.models.presets import (
+    TINY_POLICY,
+    TINY_POOLED_POLICY,
+    AGMConfig,
+    ConditioningConfig,
+    PolicyConfig,
+    UNetConfig,
+    VPMConfig,
+)
 
 
 def _obs(n=3, seed=0):
@@ -127,3 +136,25 @@ def test_inconsistent_policy_config_names_fields(tiny_vpm):
     with pytest.raises(ValueError) as e:
         VideoActionPolicy(tiny_vpm, bad)
     assert "agm.dim" in str(e.value) and "agm.num_obs_tokens" in str(e.value)
+    unpooled = replace(TINY_POOLED_POLICY, feature_pool=1)  # its 32 position embeddings are for 4 × 4 pooled maps
+    with pytest.raises(ValueError, match="video_former.num_tokens 32 != cameras × pooled map = 512 feature tokens"):
+        VideoActionPolicy(tiny_vpm, unpooled)
+    with pytest.raises(ValueError, match="feature_pool 3 does not divide the VPM's 16×16 feature map"):
+        VideoActionPolicy(tiny_vpm, replace(TINY_POLICY, feature_pool=3))
+
+
+def test_pooled_policy_acts_and_round_trips(tmp_path, tiny_vpm):
+    """`tiny_pooled`: 2 cameras × 4 × 4 cells = 32 tokens per frame; feature_pool survives save/load."""
+    policy = VideoActionPolicy(tiny_vpm, TINY_POOLED_POLICY).eval()
+    tokens, _ = policy.text(torch.randn(2, 384))
+    feats = policy.features([torch.randn(2, 4, 16, 16)] * 2, tokens, torch.Generator().manual_seed(0))
+    assert feats.shape == (2, 8, 32, 96)
+    policy.save_pretrained(tmp_path / "policy")
+    back = VideoActionPolicy.from_pretrained(tmp_path / "policy", expected=TINY_POOLED_POLICY)
+    assert back.cfg.feature_pool == 4
+    lang = torch.randn(2, 384)
+    a = policy.predict_actions(_obs(2), lang, torch.Generator().manual_seed(1))
+    assert a.shape == (2, 10, 7)
+    assert torch.equal(a, back.predict_actions(_obs(2), lang, torch.Generator().manual_seed(1)))
+    with pytest.raises(ValueError, match="feature_pool: expected 1, found 4"):
+        VideoActionPolicy.from_pretrained(tmp_path / "policy", expected=TINY_POLICY)

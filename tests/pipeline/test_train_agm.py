@@ -102,3 +102,19 @@ def test_feature_cache_matches_the_vpm_and_init_copies_the_heads(tmp_path):
     assert "loss" in train_agm(nocache, tmp_path / "n", progress=False)
     continuous = VideoActionPolicy.from_pretrained(tmp_path / "n" / "policy")
     assert pa.cfg.binarize_gripper and not continuous.cfg.binarize_gripper
+
+
+def test_pooled_preset_trains_a_pooled_policy(tmp_path):
+    """`--preset pooled` (policy tiny_pooled): the saved policy reads 4 × 4-pooled feature maps."""
+    from vampo.config import load_config
+    from vampo.models.presets import TINY_POOLED_POLICY
+    from vampo.pipeline.train_agm import STAGE
+
+    preset = load_config(TrainAGMConfig, "pooled", stage=STAGE)
+    assert preset.policy == "tiny_pooled" and preset.loop.steps * preset.loop.batch_size == 1_024_000
+    _vpm_and_cache(tmp_path, 4)
+    loop = replace(preset.loop, steps=1, batch_size=2, device="cpu", tensorboard=False, threads=1)
+    cfg = replace(preset, vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, loop=loop)
+    train_agm(cfg, tmp_path / "a")
+    policy = VideoActionPolicy.from_pretrained(tmp_path / "a" / "policy", expected=TINY_POOLED_POLICY)
+    assert policy.cfg.feature_pool == 4 and policy.video_former.cfg.num_tokens == 32

@@ -1,6 +1,7 @@
 """Vision–action coupling of a video action policy: ER of J = ∂a/∂v at evaluation states (paper Table 2).
 
-v is what the AGM sees of the VPM: the first-step feature tokens (B, F, N, C) that enter the Video Former;
+v is what the AGM sees of the VPM: the first-step feature tokens (B, F, N, C) that enter the Video Former (after
+the policy's `feature_pool`: N = 512 for the `tiny` preset, 32 for `tiny_pooled`'s 4 × 4 maps);
 a is the sampled action chunk (K × 7) with the AGM's initial noise fixed, so a(v) is a deterministic
 function and J its Jacobian. v is large (F·N·C), so J is taken along p random orthonormal directions
 (J·P, p × d_a), and ER_max = min(d_a, p).

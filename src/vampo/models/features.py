@@ -99,6 +99,17 @@ def feature_tokens(features: Tensor) -> Tensor:
     return features.reshape(b, f, c, h * w).transpose(2, 3)  # (B, F, h·w, C)
 
 
+def pool_features(features: Tensor, pool: int) -> Tensor:
+    """(B, F, C, h, w) → (B, F, C, h/pool, w/pool): the mean of each pool × pool cell (pool 1: unchanged)."""
+    if pool == 1:
+        return features
+    b, f, c, h, w = features.shape
+    if pool < 1 or h % pool or w % pool:
+        raise ValueError(f"feature_pool {pool} must be >= 1 and divide the {h}×{w} feature map")
+    pooled = F.avg_pool2d(features.reshape(b * f, c, h, w), pool)  # (B·F, C, h/p, w/p)
+    return pooled.reshape(b, f, c, h // pool, w // pool)
+
+
 @dataclass
 class FirstStep:
     """Result of one first-step VPM call."""
@@ -131,15 +142,17 @@ def camera_tokens(
     text: Tensor,
     generator: torch.Generator | None = None,
     num_frames: int | None = None,
+    pool: int = 1,
 ) -> Tensor:
     """First-step tokens of several cameras, batched through the VPM and concatenated along tokens.
 
     first_latents: one (B, C, h, w) scaled latent per camera (static first); text (B, L, D_text).
-    Returns (B, F, n_cams·h_f·w_f, C_feat). Each camera gets its own x_T draw.
+    Returns (B, F, n_cams·(h_f/pool)·(w_f/pool), C_feat): each map average-pooled over pool × pool cells.
+    Each camera gets its own x_T draw.
     """
     n = len(first_latents)
     b = first_latents[0].shape[0]
     cond = vpm.make_cond(torch.cat(first_latents, dim=0), text.repeat(n, 1, 1))  # camera-major (n·B, …)
     out = first_step(vpm, cond, generator, num_frames=num_frames)
-    tokens = feature_tokens(out.features)  # (n·B, F, h·w, C)
+    tokens = feature_tokens(pool_features(out.features, pool))  # (n·B, F, h·w / pool², C)
     return torch.cat(tokens.split(b, dim=0), dim=2)  # (B, F, n·h·w, C)

@@ -58,6 +58,13 @@ def check_policy_config(cfg: PolicyConfig, vpm: VideoPredictionModel, goal_dim: 
         bad.append(
             f"agm.num_obs_tokens {agm.num_obs_tokens} != video_former frames × latents {vf.num_frames * vf.num_latents}"
         )
+    side = vpm.cfg.feature_size
+    if cfg.feature_pool < 1 or side % cfg.feature_pool:
+        bad.append(f"feature_pool {cfg.feature_pool} does not divide the VPM's {side}×{side} feature map")
+    else:
+        n_tokens = len(cfg.cameras) * (side // cfg.feature_pool) ** 2
+        if vf.num_tokens and vf.num_tokens != n_tokens:
+            bad.append(f"video_former.num_tokens {vf.num_tokens} != cameras × pooled map = {n_tokens} feature tokens")
     if goal_dim is not None and agm.goal_dim != goal_dim:
         bad.append(f"agm.goal_dim {agm.goal_dim} != text encoder goal width {goal_dim}")
     if bad:
@@ -113,9 +120,11 @@ class VideoActionPolicy(nn.Module):
         return out
 
     def features(self, first_latents: list[Tensor], text_tokens: Tensor, generator: torch.Generator | None = None):
-        """First-step VPM tokens (B, F, n_cams·h·w, C_feat); the VPM runs without gradients."""
+        """First-step VPM tokens (B, F, n_cams·h·w / feature_pool², C_feat); the VPM runs without gradients."""
         with torch.no_grad():
-            return camera_tokens(self.vpm, first_latents, text_tokens, generator, self.cfg.video_former.num_frames)
+            return camera_tokens(
+                self.vpm, first_latents, text_tokens, generator, self.cfg.video_former.num_frames, self.cfg.feature_pool
+            )
 
     @property
     def uses_proprio(self) -> bool:

@@ -238,6 +238,10 @@ class PolicyConfig:
     cameras: tuple[str, ...] = ("rgb_static", "rgb_gripper")
     # Gripper action dimension is snapped to ±1 when executing (CALVIN's binary gripper).
     binarize_gripper: bool = True
+    # Average-pool each camera's first-step feature map over feature_pool × feature_pool cells before it becomes
+    # tokens (1 = VPP's full map). The Video Former's cost grows with the token count: `tiny_pooled` pools
+    # 16 × 16 → 4 × 4 so its AGM can see ~10⁶ training samples on 2 cores (1.5 ms per sample instead of 18).
+    feature_pool: int = 1
 
 
 # --------------------------------------------------------------------------------------------- presets
@@ -294,6 +298,15 @@ TINY_POLICY = PolicyConfig(
     agm=AGMConfig(num_obs_tokens=TINY_VPM.unet.num_frames * VideoFormerConfig().num_latents, proprio_dim=15),
 )
 
+# TINY_POLICY reading 4 × 4-pooled maps: two cameras × 16 = 32 feature tokens per frame, placed by a learned
+# position embedding (a pooled cell no longer carries its position in its neighbourhood). 12× cheaper per
+# training sample, so the ~10⁶ samples the head needs train in 26 min on 2 cores (src/vampo/assets/README.md).
+TINY_POOLED_POLICY = dataclasses.replace(
+    TINY_POLICY,
+    video_former=dataclasses.replace(TINY_POLICY.video_former, num_tokens=2 * (TINY_VPM.feature_size // 4) ** 2),
+    feature_pool=4,
+)
+
 VPP_POLICY = PolicyConfig(
     video_former=VideoFormerConfig(
         input_dim=SVD_VPM.feature_dim,  # 2560 (VPP's code); set 1280 for a single up-block as the paper lists
@@ -319,7 +332,7 @@ VPP_POLICY = PolicyConfig(
 )
 
 VPM_PRESETS: dict[str, VPMConfig] = {"tiny": TINY_VPM, "svd": SVD_VPM}
-POLICY_PRESETS: dict[str, PolicyConfig] = {"tiny": TINY_POLICY, "vpp": VPP_POLICY}
+POLICY_PRESETS: dict[str, PolicyConfig] = {"tiny": TINY_POLICY, "tiny_pooled": TINY_POOLED_POLICY, "vpp": VPP_POLICY}
 
 
 def vpm_preset(name: str) -> VPMConfig:

@@ -50,13 +50,13 @@ class TrainAGMConfig:
     save_vpm: bool = True
     # Extract first-step features once per training window (one seeded x_T each) instead of rerunning the
     # frozen VPM every step: at tiny scale the VPM forward is 5× the cost of the Video Former + AGM step. The
-    # cache is N·F·tokens·C fp16 in RAM (1.4 GB for 1746 tiny windows): turn it off at SVD scale.
+    # cache is N·F·tokens·C fp16 in RAM (1746 tiny windows: 1.4 GB unpooled, 85 MB pooled): off at SVD scale.
     feature_cache: bool = True
     # Train on the first N windows of `latents` only (0 = all); the demo's AGM retrain uses a subset.
     max_windows: int = 0
     # Train on every k-th of those windows. Cached windows start every 4 frames and overlap by 7 of 8, so a
-    # stride keeps every episode's variety at 1/k of the feature cache's RAM (0.79 MB per tiny window: 1000
-    # episodes' 32 k windows need 25 GB at k = 1, 8.4 GB at k = 3).
+    # stride keeps every episode's variety at 1/k of the feature cache's RAM (per tiny window 0.79 MB of
+    # unpooled 16 × 16 maps, 49 KB with the preset's feature_pool 4: 32 k windows need 25 GB or 1.6 GB).
     window_stride: int = 1
     # Snap the executed gripper action to ±1 (CALVIN's binary gripper); None keeps the preset's. MetaWorld's
     # experts grip with partial effort, so its data wants False (docs/metaworld.md).
