@@ -22,7 +22,6 @@ import dataclasses
 import json
 import sys
 import time
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +29,7 @@ import torch
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling script, also when loaded by path (tests)
-from imitation_ceiling import layout_features, load_windows  # noqa: E402
+from imitation_ceiling import layout_features, load_windows, success_by_category  # noqa: E402
 
 
 class StateHead(nn.Module):
@@ -99,7 +98,7 @@ def main() -> None:
     from vampo.data.calvin import load_annotations
     from vampo.data.text import SentenceEncoder
     from vampo.envs.tabletop.chains import start_state_for_task
-    from vampo.envs.tabletop.tasks import CATEGORY_OF, TASKS
+    from vampo.envs.tabletop.tasks import TASKS
     from vampo.eval.closed_loop import run_chains
 
     t0 = time.time()
@@ -133,14 +132,10 @@ def main() -> None:
         train_s = time.time() - t1
         head.eval()
         res = run_chains(HeadController(head, [s for s, _, _ in seqs], encoder, args.seed), seqs, progress=False)
-        done = [r.completed for r in res.chains]
-        cat: dict[str, list[int]] = defaultdict(list)
-        for (_, _, chain), d in zip(seqs, done, strict=True):
-            cat[CATEGORY_OF[chain[0]]].append(d)
+        rate, cats = success_by_category(seqs, [r.completed for r in res.chains])
         results.append({
             "steps": steps, "batch": batch, "lr": lr, "samples": steps * batch,
-            "final_loss": round(float(np.mean(losses[-100:])), 4), "success": round(float(np.mean(done)), 3),
-            "per_category": {c: round(float(np.mean(v)), 3) for c, v in sorted(cat.items())},
+            "final_loss": round(float(np.mean(losses[-100:])), 4), "success": rate, "per_category": cats,
             "train_s": round(train_s, 1), "eval_s": round(time.time() - t1 - train_s, 1),
         })  # fmt: skip
     print(json.dumps({

@@ -27,6 +27,7 @@ import argparse
 import json
 import time
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -45,8 +46,6 @@ def layout_features(scene: str) -> np.ndarray:
 def annotation_scenes(split: str, starts: np.ndarray) -> list[str]:
     """The scene variant of the episode holding each annotation start frame (from `vampo data generate`'s
     generation_state.json: its scene_info.npy, like CALVIN's, keeps only one frame range per scene)."""
-    from pathlib import Path
-
     path = Path(split) / "generation_state.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: needed for each episode's scene variant (a split from `vampo data generate`)")
@@ -86,6 +85,16 @@ def load_windows(split: str, chunk: int, layout: bool = True) -> tuple[np.ndarra
         Y.append(act[idx].reshape(len(fr), -1))  # (T, K·7)
         A.append(np.full(len(fr), j))
     return np.concatenate(X, dtype=np.float32), np.concatenate(Y, dtype=np.float32), np.concatenate(A), len(ann["task"])
+
+
+def success_by_category(seqs: list[tuple], completed: list[int]) -> tuple[float, dict[str, float]]:
+    """(success rate, rate per task category) of one-subtask episodes `seqs` (scene, start, (task,))."""
+    from vampo.envs.tabletop.tasks import CATEGORY_OF
+
+    cat: dict[str, list[int]] = defaultdict(list)
+    for (_, _, chain), d in zip(seqs, completed, strict=True):
+        cat[CATEGORY_OF[chain[0]]].append(d)
+    return round(float(np.mean(completed)), 3), {c: round(float(np.mean(v)), 3) for c, v in sorted(cat.items())}
 
 
 class StateController:
@@ -146,7 +155,7 @@ def main() -> None:
     torch.manual_seed(args.seed)
 
     from vampo.envs.tabletop.chains import start_state_for_task
-    from vampo.envs.tabletop.tasks import CATEGORY_OF, TASKS
+    from vampo.envs.tabletop.tasks import TASKS
     from vampo.eval.closed_loop import run_chains
 
     t0 = time.time()
@@ -178,11 +187,7 @@ def main() -> None:
     def run(make_ctrl, seqs) -> tuple[float, dict[str, float]]:
         # both controllers act without grad
         res = run_chains(make_ctrl([s for s, _, _ in seqs]), seqs, max_steps=360, progress=False)
-        done = [r.completed for r in res.chains]
-        cat: dict[str, list[int]] = defaultdict(list)
-        for (_, _, chain), d in zip(seqs, done, strict=True):
-            cat[CATEGORY_OF[chain[0]]].append(d)
-        return round(float(np.mean(done)), 3), {c: round(float(np.mean(v)), 3) for c, v in sorted(cat.items())}
+        return success_by_category(seqs, [r.completed for r in res.chains])
 
     controllers = {
         "state_mlp": lambda sc: StateController(net, mu, sd, args.chunk, args.execute, sc, not args.no_layout)

@@ -98,6 +98,12 @@ def test_ceiling_controller_executes_a_prefix_with_a_binary_gripper():
     np.testing.assert_array_equal(ctrl.layout[2], ceiling.layout_features("D"))
 
 
+def test_success_by_category_tallies_one_subtask_episodes():
+    ceiling = _script("imitation_ceiling")
+    seqs = [("A", None, ("turn_on_led",)), ("A", None, ("turn_off_led",)), ("D", None, ("open_drawer",))]
+    assert ceiling.success_by_category(seqs, [1, 0, 1]) == (0.667, {"drawer": 1.0, "led": 0.5})
+
+
 def test_budget_head_trains_on_state_and_acts_in_closed_loop_shapes():
     budget = _script("agm_budget")
     n = 6
