@@ -1,5 +1,5 @@
 """The logic inside benchmark scripts that is not a timing: the ceiling's windows, layout and controller, the
-budget benchmark's state head, nearest_motion."""
+budget benchmark's state head, the latent control's tokens and head, nearest_motion."""
 
 import importlib.util
 from pathlib import Path
@@ -139,3 +139,35 @@ def test_nearest_motion_takes_the_same_task_window_of_another_episode():
     # a task the bank lacks falls back to the nearest first frame of any task
     other = nearest_motion([win(0.0, 0.0, "c", 3)], bank, same_split=True)[0]
     assert torch.allclose(other[:, 0, 0, 0], torch.tensor([0.0, 1.0, 2.0]))
+
+
+def test_latent_tokens_keep_every_value_of_each_cell():
+    lat = _script("agm_latents").latent_tokens
+    z = torch.arange(2 * 4 * 8 * 8, dtype=torch.float32).reshape(2, 4, 8, 8)  # (B, C, h, w)
+    tok = lat(z)  # (B, (8/4)², 4·4²)
+    assert tok.shape == (2, 4, 64)
+    # token 1 is cell (row 0, col 1): channel c, offset (i, j) → value z[b, c, i, 4 + j]
+    torch.testing.assert_close(tok[1, 1].reshape(4, 4, 4), z[1, :, 0:4, 4:8])
+
+
+def test_latent_head_trains_and_acts_through_the_policy_controller():
+    mod = _script("agm_latents")
+    from vampo.eval.closed_loop import PolicyController
+    from vampo.models.presets import TINY_VPM
+    from vampo.models.text import build_text_encoder
+    from vampo.models.vae import build_vae
+
+    head = mod.LatentHead(64, torch.randn(8, 15))
+    tokens, goal, robot = torch.randn(3, 32, 64), torch.randn(3, 384), torch.randn(3, 15)
+    loss = head.agm.loss(torch.rand(3, 10, 7) * 2 - 1, head.cond(tokens, goal, robot))
+    loss.backward()
+    assert torch.isfinite(loss) and all(p.grad is not None for p in head.video_former.parameters())
+    c = TINY_VPM.cond
+    text = build_text_encoder(c.text_encoder, c.text_dim, c.text_tokens)
+    policy = mod.LatentPolicy(head.eval(), build_vae(TINY_VPM.vae).eval(), text)
+    ctrl = PolicyController(policy, 2, _Encoder(), policy.cfg.cameras)
+    ctrl.begin(None, ["turn_on_led", "open_drawer"], np.ones(2, bool))
+    obs = {"rgb_static": np.zeros((2, 64, 64, 3), np.uint8), "rgb_gripper": np.zeros((2, 32, 32, 3), np.uint8),
+           "robot_obs": np.zeros((2, 15), np.float32)}  # fmt: skip
+    a = ctrl.act(obs, None, np.ones(2, bool))
+    assert a.shape == (2, 10, 7) and set(np.unique(a[..., 6])) <= {-1.0, 1.0}

@@ -9,6 +9,7 @@ import pytest
 from vampo.data.calvin import CalvinWindows, CalvinWriter, frame_path, load_annotations, load_episodes
 from vampo.data.check import DataCheckError, check_split
 from vampo.data.generate import GenerateConfig, generate_split
+from vampo.envs.tabletop.env import TabletopVecEnv
 
 
 class HashEncoder:
@@ -72,6 +73,21 @@ def test_windows_return_what_was_written(split):
     assert last["frame"] == 16 and last["episode"] == 1
     np.testing.assert_array_equal(last["rgb_static"].numpy(), eps[1]["rgb_static"][[4, 6, 8]])
     assert len(CalvinWindows(d, 2, 1, 1, annotated_only=False)) == 11 + 8
+
+
+def test_padded_windows_start_at_every_frame_and_hold_the_last_one(split):
+    d, eps = split
+    ds = CalvinWindows(d, num_frames=3, frame_stride=2, action_chunk=4, pad_end=True)
+    assert len(ds) == 7 + 6 + 9  # every frame of [0, 6], [6, 11], [12, 20]
+    item = ds[7 + 4]  # second annotation, t = 10: frames 10, 12→11, 14→11; actions 10, 11, 11, 11
+    assert item["frame"] == 10 and item["task"] == "turn_on_led"
+    np.testing.assert_array_equal(item["rgb_static"].numpy(), eps[0]["rgb_static"][[10, 11, 11]])
+    np.testing.assert_array_equal(item["rgb_gripper"].numpy(), eps[0]["rgb_gripper"][[10, 11, 11]])
+    np.testing.assert_allclose(item["actions"].numpy(), eps[0]["rel_actions"][[10, 11, 11, 11]].astype(np.float32))
+    np.testing.assert_allclose(item["robot_obs"].numpy(), eps[0]["robot_obs"][10].astype(np.float32))
+    # a window that fits is the unpadded window
+    plain = CalvinWindows(d, num_frames=3, frame_stride=2, action_chunk=4)
+    np.testing.assert_array_equal(ds[7 + 1]["rgb_static"].numpy(), plain[4]["rgb_static"].numpy())  # t = 7
 
 
 def test_check_summary(split):
@@ -166,6 +182,16 @@ def test_generate_then_check_round_trip(tmp_path):
         np.testing.assert_array_equal(item["rgb_static"][0].numpy(), z["rgb_static"])
         np.testing.assert_allclose(item["actions"][0].numpy(), z["rel_actions"].astype(np.float32))
     assert item["task"] == ann["task"][0]
+    # a policy is evaluated on what it was trained on: the evaluation env (closed loop's default) renders a
+    # recorded state exactly as the recording did, both cameras (the gripper view once differed by resampling)
+    st = json.loads((d / "generation_state.json").read_text())
+    frames = [f for s0, s1 in st["episodes"] for f in (s0, (s0 + s1) // 2, s1)]
+    scenes = [sc for sc in st["scenes"] for _ in range(3)]
+    rec = [dict(np.load(frame_path(d, f))) for f in frames]
+    env = TabletopVecEnv(len(frames), scenes, cfg.image_size, cfg.gripper_size)
+    obs = env.reset(states={k: np.stack([r[k] for r in rec]) for k in ("robot_obs", "scene_obs")})
+    for cam in ("rgb_static", "rgb_gripper"):
+        np.testing.assert_array_equal(obs[cam], np.stack([r[cam] for r in rec]), err_msg=cam)
     # the same config and seed writes the same data
     generate_split(tmp_path / "again", cfg, encoder=HashEncoder(), progress=False)
     with np.load(frame_path(d, 17)) as a, np.load(frame_path(tmp_path / "again" / "training", 17)) as b:

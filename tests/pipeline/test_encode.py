@@ -27,3 +27,41 @@ def test_encode_writes_scaled_latents(tmp_path):
         expect = encode_video(vae, frames_to_tensor(ds[1]["rgb_static"][None], TINY_VPM.vae.sample_size))[0]
     assert torch.allclose(item["latents"], expect, atol=1e-6)
     assert cache.meta["source"]["vae_scaling_factor"] == 0.5
+
+
+def test_pad_end_encodes_a_window_at_every_annotated_frame(tmp_path):
+    import numpy as np
+    import pytest
+
+    from vampo.data.calvin import CalvinWriter
+
+    rng = np.random.default_rng(0)
+    t = 9
+    ep = {
+        "rgb_static": rng.integers(0, 255, (t, 64, 64, 3), dtype=np.uint8),
+        "rgb_gripper": rng.integers(0, 255, (t, 32, 32, 3), dtype=np.uint8),
+        "depth_static": np.zeros((t, 64, 64), np.float32),
+        "depth_gripper": np.zeros((t, 32, 32), np.float32),
+        "actions": rng.normal(size=(t, 7)),
+        "rel_actions": rng.uniform(-1, 1, (t, 7)),
+        "robot_obs": rng.normal(size=(t, 15)),
+        "scene_obs": rng.normal(size=(t, 24)),
+    }
+
+    class Enc:
+        def encode(self, texts):
+            return np.ones((len(texts), 384), np.float32)
+
+    w = CalvinWriter(tmp_path / "split")
+    w.add_episode(ep, [(0, 4, "open the drawer", "open_drawer"), (5, 8, "turn on the led", "turn_on_led")], "A")
+    w.flush(Enc())
+    build_vae(VAEConfig()).save_pretrained(tmp_path / "vae")
+    cfg = EncodeConfig(data=str(tmp_path / "split"), vae=str(tmp_path / "vae"), num_frames=8, frame_stride=4,
+                       shard_size=4, device="cpu")  # fmt: skip
+    with pytest.raises(ValueError, match="no windows"):  # 28-step clips do not fit 5- and 4-frame subtasks
+        encode(cfg, tmp_path / "plain")
+    cfg.pad_end = True
+    cache = LatentDataset(encode(cfg, tmp_path / "padded"))
+    assert len(cache) == 5 + 4 and cache.meta["source"]["pad_end"] is True
+    assert [int(cache[i]["frame"]) for i in range(9)] == list(range(9))
+    torch.testing.assert_close(cache[8]["actions"], torch.as_tensor(ep["rel_actions"][[8] * 10], dtype=torch.float32))

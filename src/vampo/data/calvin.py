@@ -176,10 +176,15 @@ class CalvinWindows(Dataset):
 
     Window at t: frames t, t+s, …, t+(F−1)s and actions of t … t+K−1, all inside one language annotation
     (`annotated_only=True`) or one episode (`annotated_only=False`, with empty language).
+    `pad_end=True` starts a window at every frame of the segment instead: indices past its last frame e read
+    frame e (the scene held still, as CALVIN's loader pads observations) and the chunk repeats e's action (as
+    `benchmarks/imitation_ceiling.py`'s state windows; CALVIN's loader pads relative motion with zeros instead).
+    Without it the last (F−1)·s frames of a segment start no window, so an action head never sees the end of a
+    subtask (tiny preset, F = 8, s = 4: 52 % of the tabletop's annotated frames, the success steps included).
     """
 
     def __init__(self, split_dir: str | Path, num_frames: int = 2, frame_stride: int = 1, action_chunk: int = 10,
-                 annotated_only: bool = True):  # fmt: skip
+                 annotated_only: bool = True, pad_end: bool = False):  # fmt: skip
         if num_frames < 1 or frame_stride < 1 or action_chunk < 1:
             raise ValueError(
                 f"num_frames, frame_stride, action_chunk must be >= 1, got {num_frames}, {frame_stride}, {action_chunk}"
@@ -187,7 +192,8 @@ class CalvinWindows(Dataset):
         self.dir = Path(split_dir)
         self.F, self.s, self.K = num_frames, frame_stride, action_chunk
         self.episodes = load_episodes(self.dir)
-        span = max((num_frames - 1) * frame_stride, action_chunk - 1)
+        self.pad_end = pad_end
+        span = 0 if pad_end else max((num_frames - 1) * frame_stride, action_chunk - 1)
         starts, segs = [], []
         if annotated_only:
             self.lang = load_annotations(self.dir)
@@ -195,13 +201,16 @@ class CalvinWindows(Dataset):
         else:
             self.lang = None
             ranges = self.episodes
+        ends = []
         for i, (a, b) in enumerate(ranges):
             n = b - span - a + 1
             if n > 0:
                 starts.append(np.arange(a, a + n))
                 segs.append(np.full(n, i))
+            ends.append(b)
         self.t = np.concatenate(starts) if starts else np.zeros(0, np.int64)
         self.seg = np.concatenate(segs) if segs else np.zeros(0, np.int64)
+        self.seg_end = np.asarray(ends, np.int64)  # last frame of each segment
         self.emb_dim = self.lang["emb"].shape[1] if self.lang is not None else 0
 
     def __len__(self) -> int:
@@ -209,8 +218,9 @@ class CalvinWindows(Dataset):
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         t, seg = int(self.t[i]), int(self.seg[i])
-        frame_ids = [t + j * self.s for j in range(self.F)]
-        action_ids = list(range(t, t + self.K))
+        last = int(self.seg_end[seg])  # without pad_end no index reaches past it
+        frame_ids = [min(t + j * self.s, last) for j in range(self.F)]
+        action_ids = [min(t + k, last) for k in range(self.K)]
         cache: dict[int, dict[str, np.ndarray]] = {}
         for f in sorted(set(frame_ids) | set(action_ids)):
             keys = (["rgb_static", "rgb_gripper"] if f in frame_ids else []) + (

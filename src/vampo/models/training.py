@@ -38,7 +38,9 @@ class LoopConfig:
     batch_size: int = 8  # windows per step
     lr: float = 1e-4  # AdamW learning rate (paper fine-tuning: 1e-4)
     weight_decay: float = 0.0  # AdamW decoupled weight decay
-    warmup_steps: int = 0  # linear lr warm-up, then constant
+    warmup_steps: int = 0  # linear lr warm-up, then `lr_schedule`
+    # After warm-up: "constant", or "cosine" from lr down to 0 at `steps` (diffusion policy's schedule).
+    lr_schedule: str = "constant"
     grad_clip: float = 1.0  # max global grad norm (0 disables)
     log_every: int = 10  # steps between metrics.jsonl rows
     checkpoint_every: int = 100  # steps between checkpoints (the last step always checkpoints)
@@ -167,6 +169,18 @@ def train_loop(
         torch.set_num_threads(prev_threads)
 
 
+def learning_rate(loop: LoopConfig, step: int) -> float:
+    """The lr of (0-based) step `step`: linear warm-up over `warmup_steps`, then `lr_schedule`."""
+    warm = min(1.0, (step + 1) / loop.warmup_steps) if loop.warmup_steps else 1.0
+    if loop.lr_schedule == "constant":
+        return loop.lr * warm
+    if loop.lr_schedule == "cosine":
+        w = min(loop.warmup_steps, loop.steps - 1)
+        progress = max(0, step - w) / max(1, loop.steps - w)  # 0 after warm-up … → 1 at the last step
+        return loop.lr * warm * 0.5 * (1 + math.cos(math.pi * progress))
+    raise ValueError(f"loop.lr_schedule must be 'constant' or 'cosine', got {loop.lr_schedule!r}")
+
+
 def check_run_folder(out: str | Path, resume: bool) -> None:
     """Refuse to start over a run folder that holds a checkpoint unless resuming (call it before slow setup)."""
     if not resume and (Path(out) / CHECKPOINT).exists():
@@ -175,6 +189,7 @@ def check_run_folder(out: str | Path, resume: bool) -> None:
 
 def _train_loop(loop, module, params, step_fn, out, run_cfg, resume, desc, eval_fn, eval_every) -> dict[str, float]:
     device = next(module.parameters()).device
+    learning_rate(loop, 0)  # names a bad loop.lr_schedule before any work
     if loop.mixed_precision not in ("no", "bf16"):
         raise ValueError(f"loop.mixed_precision must be 'no' or 'bf16', got {loop.mixed_precision!r}")
     opt = torch.optim.AdamW(params, lr=loop.lr, weight_decay=loop.weight_decay)
@@ -193,7 +208,7 @@ def _train_loop(loop, module, params, step_fn, out, run_cfg, resume, desc, eval_
     bar = tqdm(range(start, loop.steps), initial=start, total=loop.steps, desc=desc, dynamic_ncols=True)
     module.train()
     for step in bar:
-        lr = loop.lr * min(1.0, (step + 1) / loop.warmup_steps) if loop.warmup_steps else loop.lr
+        lr = learning_rate(loop, step)
         for group in opt.param_groups:
             group["lr"] = lr
         g = step_generator(loop.seed, step, device)

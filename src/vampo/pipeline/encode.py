@@ -39,6 +39,10 @@ class EncodeConfig:
     action_chunk: int = 10
     # Only windows inside a language annotation (what the VPM/AGM train on).
     annotated_only: bool = True
+    # Start a window at every frame, padding past the annotation's end with its last frame and action (CALVIN's
+    # loader pads observations alike). Off, the last (num_frames − 1)·frame_stride frames of every subtask start
+    # no window: the AGM never learns how a subtask ends (on the tabletop 52 % of the annotated frames).
+    pad_end: bool = False
     # Also encode the gripper camera (`latents_gripper`; the AGM needs it).
     gripper: bool = True
     # Windows per shard file (the unit of resumption) and per VAE batch.
@@ -89,6 +93,7 @@ def encode(cfg: EncodeConfig, out: str | Path, resume: bool = False, dataset: Da
             frame_stride=cfg.frame_stride,
             action_chunk=cfg.action_chunk,
             annotated_only=cfg.annotated_only,
+            pad_end=cfg.pad_end,
         )
     if cfg.limit or cfg.every > 1:
         dataset = _Subsample(dataset, cfg.every, cfg.limit)

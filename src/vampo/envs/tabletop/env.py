@@ -39,7 +39,9 @@ class TabletopVecEnv:
         gripper_size: int = 32,
         depth: bool = False,
         render: bool = True,
-        gripper_filter: str = "nearest",
+        # Gripper-camera resampling. Demonstrations are recorded with "bilinear"; a policy evaluated on "nearest"
+        # sees gripper images 3/255 off on average (up to 113) from those it was trained on.
+        gripper_filter: str = "bilinear",
     ):
         self.num_envs = int(num_envs)
         self.render_images = render  # False: observations hold robot_obs and scene_obs only (fast, for experts)

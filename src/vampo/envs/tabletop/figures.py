@@ -37,8 +37,7 @@ def save_scene_grid(path: str | Path, image_size: int = 128, gripper_size: int =
     import matplotlib.pyplot as plt
 
     names = sorted(SCENES)
-    env = TabletopVecEnv(2 * len(names), [n for n in names for _ in range(2)], image_size, gripper_size,
-                         gripper_filter="bilinear")  # fmt: skip
+    env = TabletopVecEnv(2 * len(names), [n for n in names for _ in range(2)], image_size, gripper_size)
     states = [s for n in names for s in (sample_start_state(n, np.random.default_rng(3)), showcase_state(n))]
     obs = env.reset(states={k: np.stack([s[k] for s in states]) for k in ("robot_obs", "scene_obs")})
     fig, axes = plt.subplots(len(names), 4, figsize=(8, 2.1 * len(names)), dpi=80)

@@ -37,7 +37,7 @@ class Renderer:
     """Renders (N envs) → rgb_static (N, H, H, 3), rgb_gripper (N, h, h, 3) uint8 and optional depth."""
 
     def __init__(
-        self, image_size: int = 64, gripper_size: int = 32, depth: bool = False, gripper_filter: str = "nearest"
+        self, image_size: int = 64, gripper_size: int = 32, depth: bool = False, gripper_filter: str = "bilinear"
     ):
         for name, v in (("image_size", image_size), ("gripper_size", gripper_size)):
             if not 16 <= int(v) <= MAX_IMAGE_SIZE:

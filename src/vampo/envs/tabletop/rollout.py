@@ -54,8 +54,7 @@ def run_expert_chains(
     from vampo.eval.closed_loop import ExpertController, run_chains
 
     n = len(chains)
-    env = TabletopVecEnv(n, list(scenes), image_size, gripper_size, depth=depth and record, render=record,
-                         gripper_filter="bilinear")  # fmt: skip
+    env = TabletopVecEnv(n, list(scenes), image_size, gripper_size, depth=depth and record, render=record)
     recorder = _Recorder() if record else None
     sequences = [(scenes[i], states[i], tuple(chains[i])) for i in range(n)]
     out = run_chains(ExpertController(list(scenes), noise=noise, rng=rng), sequences, max_steps=max_steps,
