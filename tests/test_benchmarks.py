@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from calvin_fixtures import fake_episode
 from vampo.data.calvin import CalvinWriter
 from vampo.envs.tabletop.scene import SCENES
 from vampo.envs.tabletop.tasks import TASK_INDEX, TASKS
@@ -30,18 +31,7 @@ class _Encoder:
 
 
 def _split(tmp_path: Path) -> tuple[Path, dict[str, np.ndarray]]:
-    rng = np.random.default_rng(0)
-    t = 9
-    ep = {
-        "rgb_static": np.zeros((t, 64, 64, 3), np.uint8),
-        "rgb_gripper": np.zeros((t, 32, 32, 3), np.uint8),
-        "depth_static": np.zeros((t, 64, 64), np.float32),
-        "depth_gripper": np.zeros((t, 32, 32), np.float32),
-        "actions": rng.normal(size=(t, 7)),
-        "rel_actions": rng.uniform(-1, 1, (t, 7)),
-        "robot_obs": rng.normal(size=(t, 15)),
-        "scene_obs": rng.normal(size=(t, 24)),
-    }
+    ep = fake_episode(9, np.random.default_rng(0))
     w = CalvinWriter(tmp_path / "training")
     w.add_episode(ep, [(0, 4, "open the drawer", "open_drawer"), (5, 8, "turn on the led", "turn_on_led")], "A")
     w.flush(_Encoder())

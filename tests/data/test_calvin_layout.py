@@ -6,6 +6,7 @@ import sys
 import numpy as np
 import pytest
 
+from calvin_fixtures import fake_episode
 from vampo.data.calvin import CalvinWindows, CalvinWriter, frame_path, load_annotations, load_episodes
 from vampo.data.check import DataCheckError, check_split
 from vampo.data.generate import GenerateConfig, generate_split
@@ -22,24 +23,11 @@ class HashEncoder:
         return np.asarray(out, np.float32).reshape(-1, 384)
 
 
-def _episode(t, rng, hw=(64, 64), ghw=(32, 32)):
-    return {
-        "rgb_static": rng.integers(0, 255, (t, *hw, 3), dtype=np.uint8),
-        "rgb_gripper": rng.integers(0, 255, (t, *ghw, 3), dtype=np.uint8),
-        "depth_static": rng.random((t, *hw)).astype(np.float32),
-        "depth_gripper": rng.random((t, *ghw)).astype(np.float32),
-        "actions": rng.normal(size=(t, 7)),
-        "rel_actions": rng.uniform(-1, 1, (t, 7)),
-        "robot_obs": rng.normal(size=(t, 15)),
-        "scene_obs": rng.normal(size=(t, 24)),
-    }
-
-
 @pytest.fixture
 def split(tmp_path):
     rng = np.random.default_rng(0)
     w = CalvinWriter(tmp_path / "training")
-    eps = [_episode(12, rng), _episode(9, rng)]
+    eps = [fake_episode(12, rng), fake_episode(9, rng)]
     w.add_episode(eps[0], [(0, 6, "open the drawer", "open_drawer"), (6, 11, "turn on the led", "turn_on_led")], "A")
     w.add_episode(eps[1], [(0, 8, "push the red block to the left", "push_red_block_left")], "B")
     w.flush(HashEncoder())
@@ -99,7 +87,8 @@ def test_check_summary(split):
 
 def test_check_accepts_calvin_frame_sizes(tmp_path):
     w = CalvinWriter(tmp_path / "validation")
-    w.add_episode(_episode(3, np.random.default_rng(1), (200, 200), (84, 84)), [(0, 2, "lift", "lift_red_block_table")])
+    ep = fake_episode(3, np.random.default_rng(1), (200, 200), (84, 84))
+    w.add_episode(ep, [(0, 2, "lift", "lift_red_block_table")])
     w.flush(HashEncoder())
     s = check_split(tmp_path / "validation")
     assert s["rgb_static"] == [200, 200, 3] and s["rgb_gripper"] == [84, 84, 3]

@@ -33,20 +33,10 @@ def test_pad_end_encodes_a_window_at_every_annotated_frame(tmp_path):
     import numpy as np
     import pytest
 
+    from calvin_fixtures import fake_episode
     from vampo.data.calvin import CalvinWriter
 
-    rng = np.random.default_rng(0)
-    t = 9
-    ep = {
-        "rgb_static": rng.integers(0, 255, (t, 64, 64, 3), dtype=np.uint8),
-        "rgb_gripper": rng.integers(0, 255, (t, 32, 32, 3), dtype=np.uint8),
-        "depth_static": np.zeros((t, 64, 64), np.float32),
-        "depth_gripper": np.zeros((t, 32, 32), np.float32),
-        "actions": rng.normal(size=(t, 7)),
-        "rel_actions": rng.uniform(-1, 1, (t, 7)),
-        "robot_obs": rng.normal(size=(t, 15)),
-        "scene_obs": rng.normal(size=(t, 24)),
-    }
+    ep = fake_episode(9, np.random.default_rng(0))
 
     class Enc:
         def encode(self, texts):

@@ -39,7 +39,7 @@ class LoopConfig:
     lr: float = 1e-4  # AdamW learning rate (paper fine-tuning: 1e-4)
     weight_decay: float = 0.0  # AdamW decoupled weight decay
     warmup_steps: int = 0  # linear lr warm-up, then `lr_schedule`
-    # After warm-up: "constant", or "cosine" from lr down to 0 at `steps` (diffusion policy's schedule).
+    # After warm-up: "constant", or "cosine" from lr towards 0 at `steps` (diffusion policy's schedule).
     lr_schedule: str = "constant"
     grad_clip: float = 1.0  # max global grad norm (0 disables)
     log_every: int = 10  # steps between metrics.jsonl rows
