@@ -192,7 +192,6 @@ class CalvinWindows(Dataset):
         self.dir = Path(split_dir)
         self.F, self.s, self.K = num_frames, frame_stride, action_chunk
         self.episodes = load_episodes(self.dir)
-        self.pad_end = pad_end
         span = 0 if pad_end else max((num_frames - 1) * frame_stride, action_chunk - 1)
         starts, segs = [], []
         if annotated_only:
