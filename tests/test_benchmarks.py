@@ -1,5 +1,5 @@
 """The logic inside benchmark scripts that is not a timing: the ceiling's windows, layout and controller, the
-budget benchmark's state head, the latent control's tokens and head, nearest_motion."""
+budget benchmark's state head, the latent control's tokens and head, nearest_motion, the oracle's rollouts."""
 
 import importlib.util
 from pathlib import Path
@@ -161,3 +161,27 @@ def test_latent_head_trains_and_acts_through_the_policy_controller():
            "robot_obs": np.zeros((2, 15), np.float32)}  # fmt: skip
     a = ctrl.act(obs, None, np.ones(2, bool))
     assert a.shape == (2, 10, 7) and set(np.unique(a[..., 6])) <= {-1.0, 1.0}
+
+
+def test_oracle_replay_reproduces_the_recording_and_expert_samples_vary(tmp_path):
+    """vpm_oracle: restoring a recorded state and replaying its actions renders the recorded frames exactly;
+    re-running the expert from it gives clips that start there and differ between samples."""
+    from vampo.data.calvin import load_annotations, load_frame
+    from vampo.data.generate import GenerateConfig, generate_split
+
+    oracle = _script("vpm_oracle")
+    generate_split(tmp_path, GenerateConfig(scenes=["A"], episodes=1, chain_len=1, batch=1, seed=0),
+                   encoder=_Encoder(), progress=False)  # fmt: skip
+    split = tmp_path / "training"
+    ann = load_annotations(split)
+    (a, b), task = ann["indx"][0], ann["task"][0]
+    t = int(a) + 3
+    assert t + 4 <= b
+    rec = np.stack([load_frame(split, t + 2 * j, ["rgb_static"])["rgb_static"] for j in range(3)])  # (3, H, W, 3)
+    rep = oracle.expert_futures(split, [t], [task], num_frames=3, stride=2, samples=5, noise=0.1, seed=0, replay=True)
+    assert rep.shape == (1, 1, *rec.shape) and rep.dtype == np.uint8  # replay runs once, whatever `samples`
+    np.testing.assert_array_equal(rep[0, 0], rec)
+    smp = oracle.expert_futures(split, [t, t], [task, task], num_frames=3, stride=2, samples=4, noise=0.1, seed=0)
+    assert smp.shape == (2, 4, *rec.shape)
+    np.testing.assert_array_equal(smp[:, :, 0], np.broadcast_to(rec[0], smp[:, :, 0].shape))
+    assert not np.array_equal(smp[0, 0, 2], smp[0, 1, 2])  # each run draws its own speed and action noise

@@ -118,3 +118,12 @@ def test_pooled_preset_trains_a_pooled_policy(tmp_path):
     train_agm(cfg, tmp_path / "a")
     policy = VideoActionPolicy.from_pretrained(tmp_path / "a" / "policy", expected=TINY_POOLED_POLICY)
     assert policy.cfg.feature_pool == 4 and policy.video_former.cfg.num_tokens == 32
+    # Fine-tuning from it (the demo's AGM retrain from the shipped policy) keeps its architecture; a preset
+    # named beside `init` must be init's own.
+    tune = replace(cfg, policy=None, init=str(tmp_path / "a" / "policy"), loop=replace(loop, lr=0.0))
+    train_agm(tune, tmp_path / "b")
+    tuned = VideoActionPolicy.from_pretrained(tmp_path / "b" / "policy", expected=TINY_POOLED_POLICY)
+    sa, sb = policy.agm.state_dict(), tuned.agm.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    with pytest.raises(ValueError, match="policy config mismatch.*feature_pool"):
+        train_agm(replace(tune, policy="tiny"), tmp_path / "c2")

@@ -1,5 +1,5 @@
 # vampo demo --preset full --out DIR: the README's main job (≤ 30 min on 2 CPU cores). From the shipped tiny
-# policy: its own 48 training episodes (seed 0) + 8 held-out ones, GRPO on the VPM, the AGM retrained on the
+# policy: its VPM's 48 training episodes (seed 0) + 8 held-out ones, GRPO on the VPM, the AGM retrained on the
 # post-trained features (fine-tuned from the base AGM), three variants evaluated on the same 50 chains of scene D.
 base: shipped
 cpu_threads: 2

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from vampo.models.presets import TINY_POLICY, TINY_VPM
+from vampo.models.presets import TINY_POOLED_POLICY, TINY_VPM
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 TINY_POLICY_DIR = ASSETS / "tiny_policy"  # VideoActionPolicy folder: vpm/ (unet/, vae/), video_former/, agm/
@@ -21,7 +21,9 @@ vampo encode --preset full --out runs/cache data=runs/data/training vae=runs/vae
 vampo encode --preset full --out runs/cache_val data=runs/data/validation vae=runs/vae/vae
 vampo pretrain-vpm --preset full --out runs/vpm latents=runs/cache heldout_latents=runs/cache_val vae=runs/vae/vae \\
     loop.threads=2
-vampo train-agm --preset full --out runs/agm vpm=runs/vpm/vpm latents=runs/cache heldout_latents=runs/cache_val
+vampo data generate --out runs/data1000 --episodes 1000 --seed 3
+vampo encode --preset full --out runs/cache_pad data=runs/data1000/training vae=runs/vpm/vpm every=24 pad_end=true
+vampo train-agm --preset pooled --out runs/agm vpm=runs/vpm/vpm latents=runs/cache_pad heldout_latents=runs/cache_val
 cp -r runs/agm/policy src/vampo/assets/tiny_policy"""
 
 
@@ -33,13 +35,13 @@ def shipped_policy_dir() -> Path:
 
 
 def load_shipped_policy():
-    """The shipped tiny `VideoActionPolicy`, checked against the tiny presets (VPM and policy)."""
+    """The shipped tiny `VideoActionPolicy`, checked against its presets (VPM `tiny`, policy `tiny_pooled`)."""
     from vampo.models.policy import VideoActionPolicy
     from vampo.models.vpm import VideoPredictionModel
 
     path = shipped_policy_dir()
     vpm = VideoPredictionModel.from_pretrained(path / "vpm", expected=_tiny_vpm_with_stored_vae(path))
-    return VideoActionPolicy.from_pretrained(path, expected=TINY_POLICY, vpm=vpm)
+    return VideoActionPolicy.from_pretrained(path, expected=TINY_POOLED_POLICY, vpm=vpm)
 
 
 def _tiny_vpm_with_stored_vae(path: Path):

@@ -45,7 +45,7 @@ class DemoConfig:
     base: str = "shipped"
     # A CALVIN-layout root holding training/ and validation/; None = record both with the built-in experts.
     data: str | None = None
-    # Demonstrations to post-train on (the shipped policy was trained on exactly these: 48 episodes, seed 0).
+    # Demonstrations to post-train on: the shipped VPM's own 48 episodes, seed 0 (its AGM saw a 1000-episode split).
     train_data: GenerateConfig = field(default_factory=lambda: GenerateConfig(episodes=48, seed=0))
     # Held-out demonstrations for the latent metrics (another seed, same scenes A–C).
     val_data: GenerateConfig = field(default_factory=lambda: GenerateConfig(split="validation", episodes=8, seed=1))
@@ -413,10 +413,14 @@ def _plots(results: dict[str, dict[str, Any]], lat: dict[str, Any], er: dict[str
             pt = results[name]["per_task"]
             vals = [pt[t]["success_rate"] if t in pt else np.nan for t in tasks]
             ax.barh(np.arange(len(tasks)) + (k - 1) * h, vals, h, color=colors[name], label=name)
+            for j, t in enumerate(tasks):  # successes / attempts: a full bar may be 1 of 1
+                if t in pt and pt[t]["successes"] > 0:
+                    ax.text(vals[j] + 0.01, j + (k - 1) * h, f"{pt[t]['successes']}/{pt[t]['attempts']}",
+                            va="center", fontsize=6)  # fmt: skip
         ax.set_yticks(range(len(tasks)))
         ax.set_yticklabels(tasks, fontsize=7)
         ax.invert_yaxis()
-        ax.set_xlim(0, 1)
+        ax.set_xlim(0, 1.1)
         if not any(v["success_rate"] > 0 for r in results.values() for v in r["per_task"].values()):
             ax.text(0.5, 0.5, "no subtask completed by any variant", transform=ax.transAxes, ha="center",
                     va="center", color="#d62728", fontsize=11)  # fmt: skip

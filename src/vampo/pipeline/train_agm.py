@@ -36,8 +36,9 @@ class TrainAGMConfig:
 
     # Diffusers-layout VPM folder (from `vampo pretrain-vpm` or GRPO post-training).
     vpm: str = ""
-    # Policy (Video Former + AGM) preset: tiny, vpp.
-    policy: str = "tiny"
+    # Policy (Video Former + AGM) preset: tiny, tiny_pooled, vpp. None = `tiny` for a fresh init, and the stored
+    # architecture of `init` when fine-tuning (given with `init`, it must match that folder's config).
+    policy: str | None = None
     # Latent cache folder with `latents_gripper` (`vampo encode` with gripper=true).
     latents: str = ""
     # A separate held-out latent cache (e.g. the validation split); when set, all of `latents` is trained on.
@@ -160,22 +161,31 @@ def proprio_of(dataset: Dataset, indices: list[int]) -> Tensor:
 
 
 def build_policy(cfg: TrainAGMConfig, vpm: VideoPredictionModel, device: torch.device) -> VideoActionPolicy:
-    """The policy to train: preset `cfg.policy`, fresh (seeded) or with the heads of `cfg.init`."""
-    with torch.random.fork_rng():
-        torch.manual_seed(cfg.loop.seed)
-        c = vpm.cfg.cond
-        text = build_text_encoder(c.text_encoder, c.text_dim, c.text_tokens, cfg.clip_path)
-        preset = policy_preset(cfg.policy)
-        if cfg.binarize_gripper is not None:
-            preset = replace(preset, binarize_gripper=cfg.binarize_gripper)
-        policy = VideoActionPolicy(vpm, preset, text).to(device)
+    """The policy to train: preset `cfg.policy`, fresh (seeded), or `cfg.init`'s architecture and heads."""
+    start = None
     if cfg.init is not None:
         from vampo.models.assets import shipped_policy_dir
 
         src = shipped_policy_dir() if cfg.init == "shipped" else Path(cfg.init)
         if not src.is_dir():
             raise FileNotFoundError(f"train-agm config key 'init': policy folder not found: {src}")
-        start = VideoActionPolicy.from_pretrained(src, expected=policy.cfg, vpm=vpm)
+        expected = None if cfg.policy is None else policy_preset(cfg.policy)  # a named preset must match init's
+        try:
+            start = VideoActionPolicy.from_pretrained(src, expected=expected, vpm=vpm)
+        except ValueError as e:
+            if expected is None:
+                raise
+            raise ValueError(f"train-agm config keys 'policy' ({cfg.policy}) and 'init' disagree: {e}; set "
+                             "policy=null to fine-tune init's own architecture") from e  # fmt: skip
+    with torch.random.fork_rng():
+        torch.manual_seed(cfg.loop.seed)
+        c = vpm.cfg.cond
+        text = build_text_encoder(c.text_encoder, c.text_dim, c.text_tokens, cfg.clip_path)
+        preset = start.cfg if start is not None else policy_preset(cfg.policy or "tiny")
+        if cfg.binarize_gripper is not None:
+            preset = replace(preset, binarize_gripper=cfg.binarize_gripper)
+        policy = VideoActionPolicy(vpm, preset, text).to(device)
+    if start is not None:
         policy.video_former.load_state_dict(start.video_former.state_dict())
         policy.agm.load_state_dict(start.agm.state_dict())
     return policy

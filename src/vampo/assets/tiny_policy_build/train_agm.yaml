@@ -1,25 +1,27 @@
 vpm: src/vampo/assets/tiny_policy/vpm
-policy: tiny
-latents: /tmp/real/cache
-heldout_latents: /tmp/real/cache_val
+policy: tiny_pooled
+latents: runs/cache_pad
+heldout_latents: runs/cache_val
 heldout: 32
 clip_path: null
 save_vpm: true
 feature_cache: true
 max_windows: 0
+window_stride: 1
 binarize_gripper: null
 init: null
 loop:
-  steps: 3000
-  batch_size: 16
-  lr: 0.0003
+  steps: 4000
+  batch_size: 256
+  lr: 0.001
   weight_decay: 0.01
-  warmup_steps: 20
+  warmup_steps: 100
+  lr_schedule: constant
   grad_clip: 1.0
-  log_every: 25
+  log_every: 50
   checkpoint_every: 500
   seed: 0
   device: auto
   tensorboard: true
   mixed_precision: 'no'
-  threads: 1
+  threads: 2

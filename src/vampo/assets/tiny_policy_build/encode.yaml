@@ -1,0 +1,13 @@
+data: runs/data1000/training
+vae: src/vampo/assets/tiny_policy/vpm
+num_frames: 8
+frame_stride: 4
+action_chunk: 10
+annotated_only: true
+pad_end: true
+gripper: true
+shard_size: 256
+batch_size: 32
+every: 24
+limit: 0
+vae_scaling_factor: 0.3773789703845978
