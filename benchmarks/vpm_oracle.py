@@ -90,6 +90,9 @@ def main() -> None:
         args.vae = str(shipped_policy_dir() / "vpm")
     vae = load_vae(Path(args.vae) / "vae" if (Path(args.vae) / "vae").is_dir() else Path(args.vae)).eval()
     cfg_path = Path(args.data) / "config.yaml"
+    if args.noise is None and not cfg_path.is_file():
+        raise FileNotFoundError(f"{cfg_path}: needed for the experts' noise (a split from `vampo data generate`); "
+                                "or pass --noise")  # fmt: skip
     noise = args.noise if args.noise is not None else float(yaml.safe_load(cfg_path.read_text())["noise"])
     ds = LatentDataset(args.heldout_latents)
     src = json.loads((Path(args.heldout_latents) / "meta.json").read_text())["source"]

@@ -90,12 +90,14 @@ def test_feature_cache_matches_the_vpm_and_init_copies_the_heads(tmp_path):
         train_agm(replace(base, window_stride=0), tmp_path / "z", progress=False)
     # lr 0: the run's heads are exactly those of the policy it was started from.
     again = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, max_windows=3,
-                           init=str(tmp_path / "a" / "policy"), loop=LoopConfig(steps=1, lr=0.0, **loop))  # fmt: skip
+                           init=str(tmp_path / "a" / "policy"), binarize_gripper=False,
+                           loop=LoopConfig(steps=1, lr=0.0, **loop))  # fmt: skip
     train_agm(again, tmp_path / "b", progress=False)
     pa = VideoActionPolicy.from_pretrained(tmp_path / "a" / "policy")
     pb = VideoActionPolicy.from_pretrained(tmp_path / "b" / "policy")
     sa, sb = pa.agm.state_dict(), pb.agm.state_dict()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert pa.cfg.binarize_gripper and not pb.cfg.binarize_gripper  # an override still applies to init's config
     # Without the cache the VPM runs every step; the stage still trains.
     nocache = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, feature_cache=False,
                              binarize_gripper=False, loop=LoopConfig(steps=1, **loop))  # fmt: skip

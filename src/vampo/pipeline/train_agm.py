@@ -161,8 +161,7 @@ def proprio_of(dataset: Dataset, indices: list[int]) -> Tensor:
 
 
 def build_policy(cfg: TrainAGMConfig, vpm: VideoPredictionModel, device: torch.device) -> VideoActionPolicy:
-    """The policy to train: preset `cfg.policy`, fresh (seeded), or `cfg.init`'s architecture and heads."""
-    start = None
+    """The policy to train: `cfg.init` loaded as it is (architecture and heads), or preset `cfg.policy`, fresh."""
     if cfg.init is not None:
         from vampo.models.assets import shipped_policy_dir
 
@@ -171,24 +170,23 @@ def build_policy(cfg: TrainAGMConfig, vpm: VideoPredictionModel, device: torch.d
             raise FileNotFoundError(f"train-agm config key 'init': policy folder not found: {src}")
         expected = None if cfg.policy is None else policy_preset(cfg.policy)  # a named preset must match init's
         try:
-            start = VideoActionPolicy.from_pretrained(src, expected=expected, vpm=vpm)
+            policy = VideoActionPolicy.from_pretrained(src, expected=expected, vpm=vpm, clip_path=cfg.clip_path)
         except ValueError as e:
             if expected is None:
                 raise
             raise ValueError(f"train-agm config keys 'policy' ({cfg.policy}) and 'init' disagree: {e}; set "
                              "policy=null to fine-tune init's own architecture") from e  # fmt: skip
+        if cfg.binarize_gripper is not None:
+            policy.cfg = replace(policy.cfg, binarize_gripper=cfg.binarize_gripper)
+        return policy.to(device)
     with torch.random.fork_rng():
         torch.manual_seed(cfg.loop.seed)
         c = vpm.cfg.cond
         text = build_text_encoder(c.text_encoder, c.text_dim, c.text_tokens, cfg.clip_path)
-        preset = start.cfg if start is not None else policy_preset(cfg.policy or "tiny")
+        preset = policy_preset(cfg.policy or "tiny")
         if cfg.binarize_gripper is not None:
             preset = replace(preset, binarize_gripper=cfg.binarize_gripper)
-        policy = VideoActionPolicy(vpm, preset, text).to(device)
-    if start is not None:
-        policy.video_former.load_state_dict(start.video_former.state_dict())
-        policy.agm.load_state_dict(start.agm.state_dict())
-    return policy
+        return VideoActionPolicy(vpm, preset, text).to(device)
 
 
 def train_agm(
