@@ -7,6 +7,9 @@ On the same windows of a training and a held-out latent cache (future frames 1..
   condition alone (no sampler involved);
 - `posterior_sigma_data`: D(x0 + σ_data·ε; σ_data, c), what the model makes of a noisy view of the truth;
 - `ode{n}@{σ_max}`: Euler ODE samples of n Karras steps from σ_max to the VPM's σ_min (same x_T for all);
+- `trajectory` (with `--trajectory`): along the VPM's own ODE (`--steps`' largest count from σ_max), the L1
+  of each step's denoised D on the values that stay put (|x_t − x_0| ≤ 0.02, future frames) and on those that
+  move; it shows at which σ the sample gains the error its final L1 carries;
 - `nearest_motion`: no model — the motion (x_t − x_0) of the training window with the same task (any task if
   none), from another episode, whose first frame is nearest in L1, added to this first frame: a sample from the
   training data's own empirical conditional, i.e. what a sampler that had memorised the demonstrations scores.
@@ -16,6 +19,7 @@ A sampler problem shows as ODE samples far worse than `mean_xT`; an under-fitted
 
     python benchmarks/vpm_heldout.py --latents runs/cache --heldout-latents runs/cache_val          # ≈ 2 min
     python benchmarks/vpm_heldout.py --latents runs/cache --heldout-latents runs/cache_val --quick  # ≈ 10 s
+    python benchmarks/vpm_heldout.py --latents runs/cache --heldout-latents runs/cache_val --steps 20 --trajectory
 """
 
 from __future__ import annotations
@@ -39,13 +43,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="8 windows, 5 steps (the numbers mean little)")
+    ap.add_argument("--trajectory", action="store_true", help="per-step L1 of D on static / moving values")
     args = ap.parse_args()
     if args.quick:
         args.windows, args.steps = 8, "5"
     torch.set_num_threads(args.threads)
 
     from vampo.data.latents import LatentDataset, collate_latents
-    from vampo.diffusion import karras_sigmas
+    from vampo.diffusion import euler_sample, karras_sigmas
     from vampo.eval.video import latent_metrics, sample_with_fixed_noise
     from vampo.models.assets import load_shipped_policy
     from vampo.models.vpm import VideoPredictionModel
@@ -79,12 +84,35 @@ def main() -> None:
                 for k in steps:
                     sigmas = karras_sigmas(k, c.sigma_min, smax)
                     preds[f"ode{k}@{smax:g}"] = sample_with_fixed_noise(vpm, cond, sigmas, smax * x_T)
+            trajectory: list[dict[str, float]] = []  # one row per ODE step, then the sample (σ = 0)
+            if args.trajectory:
+                seen: list = []  # StepInfo of each step
+                sigmas = karras_sigmas(max(steps), c.sigma_min, c.sigma_max)
+                sample = euler_sample(vpm, c.sigma_max * x_T, sigmas, cond, callback=seen.append)
+                for info in seen:
+                    trajectory.append({"sigma": round(float(info.sigma), 4), **static_moving_l1(info.denoised, x0)})
+                trajectory.append({"sigma": 0.0, **static_moving_l1(sample, x0)})
         preds["nearest_motion"] = nearest_motion(items, bank_items, same_split=split == "training")
         m = latent_metrics(preds, x0)  # future frames 1..F−1, plus copy_first_frame
         row = {"windows": n, "copy_first": round(m.pop("copy_first_frame")["l1"], 5)}
         row.update({name: round(v["l1"], 5) for name, v in m.items()})
+        if trajectory:
+            row["copy_first_static_moving"] = static_moving_l1(x0[:, :1].expand_as(x0), x0)
+            row["trajectory"] = trajectory
         out[split] = row
     print(json.dumps({"benchmark": "vpm_heldout", "vpm": args.vpm, **out, "wall_s": round(time.time() - t0, 1)}))
+
+
+MOVING = 0.02  # latent values that change by more than this over the clip "move" (≈ 9 % of held-out values)
+
+
+def static_moving_l1(pred: torch.Tensor, x0: torch.Tensor, threshold: float = MOVING) -> dict[str, float]:
+    """Mean |pred − x0| over future frames on the values with |x0_t − x0_0| ≤ threshold ("static"), and the rest."""
+    err = (pred - x0)[:, 1:].abs()  # (N, F−1, C, h, w)
+    moving = (x0[:, 1:] - x0[:, :1]).abs() > threshold
+    static = err[~moving].mean().item() if (~moving).any() else float("nan")
+    move = err[moving].mean().item() if moving.any() else float("nan")
+    return {"static": round(static, 5), "moving": round(move, 5)}
 
 
 def nearest_motion(items: list[dict], bank: list[dict], same_split: bool) -> torch.Tensor:

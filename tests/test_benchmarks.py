@@ -185,3 +185,14 @@ def test_oracle_replay_reproduces_the_recording_and_expert_samples_vary(tmp_path
     assert smp.shape == (2, 4, *rec.shape)
     np.testing.assert_array_equal(smp[:, :, 0], np.broadcast_to(rec[0], smp[:, :, 0].shape))
     assert not np.array_equal(smp[0, 0, 2], smp[0, 1, 2])  # each run draws its own speed and action noise
+
+
+def test_static_moving_l1_splits_future_values_by_how_far_they_move():
+    split = _script("vpm_heldout").static_moving_l1
+    x0 = torch.zeros(1, 3, 1, 1, 2)  # (N, F, C, h, w): value 0 stays, value 1 moves by 0.5 then 1.0
+    x0[0, 1, 0, 0, 1], x0[0, 2, 0, 0, 1] = 0.5, 1.0
+    pred = x0.clone()
+    pred[0, 1:, 0, 0, 0] = torch.tensor([0.1, 0.3])  # static errors 0.1, 0.3
+    pred[0, 1:, 0, 0, 1] = 0.0  # copying: moving errors 0.5, 1.0
+    pred[0, 0] = 9.0  # frame 0 is not scored
+    assert split(pred, x0, 0.02) == {"static": 0.2, "moving": 0.75}
