@@ -7,7 +7,7 @@ On the same windows of a training and a held-out latent cache (future frames 1..
   condition alone (no sampler involved);
 - `posterior_sigma_data`: D(x0 + σ_data·ε; σ_data, c), what the model makes of a noisy view of the truth;
 - `ode{n}@{σ_max}`: Euler ODE samples of n Karras steps from σ_max to the VPM's σ_min (same x_T for all);
-- `trajectory` (with `--trajectory`): along the VPM's own ODE (`--steps`' largest count from σ_max), the L1
+- `trajectory` (with `--trajectory`): along the ODE of the largest `--steps` count from the first σ_max, the L1
   of each step's denoised D on the values that stay put (|x_t − x_0| ≤ 0.02, future frames) and on those that
   move; it shows at which σ the sample gains the error its final L1 carries;
 - `nearest_motion`: no model — the motion (x_t − x_0) of the training window with the same task (any task if
@@ -51,7 +51,7 @@ def main() -> None:
 
     from vampo.data.latents import LatentDataset, collate_latents
     from vampo.diffusion import euler_sample, karras_sigmas
-    from vampo.eval.video import latent_metrics, sample_with_fixed_noise
+    from vampo.eval.video import latent_metrics
     from vampo.models.assets import load_shipped_policy
     from vampo.models.vpm import VideoPredictionModel
     from vampo.pipeline.pretrain_vpm import cond_from_batch
@@ -80,18 +80,18 @@ def main() -> None:
             preds = {"mean_xT": vpm(c.sigma_max * x_T, c.sigma_max, cond)}
             sd = vpm.pre.sigma_data
             preds["posterior_sigma_data"] = vpm(x0 + sd * torch.randn(x0.shape, generator=g), sd, cond)
+            trajectory: list[dict[str, float]] = []  # one row per ODE step, then the sample (σ = 0)
             for smax in sigma_maxes:
                 for k in steps:
+                    traced = args.trajectory and smax == sigma_maxes[0] and k == max(steps)
+                    seen: list = []  # StepInfo of each step of the traced ODE
                     sigmas = karras_sigmas(k, c.sigma_min, smax)
-                    preds[f"ode{k}@{smax:g}"] = sample_with_fixed_noise(vpm, cond, sigmas, smax * x_T)
-            trajectory: list[dict[str, float]] = []  # one row per ODE step, then the sample (σ = 0)
-            if args.trajectory:
-                seen: list = []  # StepInfo of each step
-                sigmas = karras_sigmas(max(steps), c.sigma_min, c.sigma_max)
-                sample = euler_sample(vpm, c.sigma_max * x_T, sigmas, cond, callback=seen.append)
-                for info in seen:
-                    trajectory.append({"sigma": round(float(info.sigma), 4), **static_moving_l1(info.denoised, x0)})
-                trajectory.append({"sigma": 0.0, **static_moving_l1(sample, x0)})
+                    sample = euler_sample(vpm, smax * x_T, sigmas, cond, callback=seen.append if traced else None)
+                    preds[f"ode{k}@{smax:g}"] = sample
+                    for info in seen:
+                        trajectory.append({"sigma": round(float(info.sigma), 4), **static_moving_l1(info.denoised, x0)})
+                    if traced:
+                        trajectory.append({"sigma": 0.0, **static_moving_l1(sample, x0)})
         preds["nearest_motion"] = nearest_motion(items, bank_items, same_split=split == "training")
         m = latent_metrics(preds, x0)  # future frames 1..F−1, plus copy_first_frame
         row = {"windows": n, "copy_first": round(m.pop("copy_first_frame")["l1"], 5)}
