@@ -37,7 +37,7 @@ def _cfg(cache, steps, **kw):
     loop = LoopConfig(
         steps=steps, batch_size=2, log_every=1, checkpoint_every=2, device="cpu", tensorboard=False, threads=1
     )
-    return PretrainVPMConfig(latents=str(cache / "c"), heldout=2, eval_steps=3, loop=loop, **kw)
+    return PretrainVPMConfig(latents=str(cache / "c"), loop=loop, **{"heldout": 2, "eval_steps": 3, **kw})
 
 
 def test_pretrain_run_folder_and_exact_resume(cache, tmp_path):
@@ -58,6 +58,18 @@ def test_pretrain_run_folder_and_exact_resume(cache, tmp_path):
     wb = load_file(str(tmp_path / "b" / "checkpoint" / "weights.safetensors"))
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     assert [r["step"] for r in read_metrics(tmp_path / "b" / "metrics.jsonl")] == [1, 2, 3, 4]
+
+
+def test_noise_distribution_override_is_trained_with_and_saved(cache, tmp_path):
+    pretrain_vpm(_cfg(cache, 1, vae=str(cache / "vae"), heldout=0), tmp_path / "base")
+    base = VideoPredictionModel.from_pretrained(tmp_path / "base" / "vpm")
+    assert (base.cfg.cond.p_mean, base.cfg.cond.p_std) == (TINY_VPM.cond.p_mean, TINY_VPM.cond.p_std)
+    pretrain_vpm(_cfg(cache, 1, init=str(tmp_path / "base" / "vpm"), p_mean=0.25), tmp_path / "ft")
+    ft = VideoPredictionModel.from_pretrained(tmp_path / "ft" / "vpm")
+    assert (ft.cfg.cond.p_mean, ft.cfg.cond.p_std) == (0.25, TINY_VPM.cond.p_std)
+    assert ft.pre.p_mean == 0.25
+    with pytest.raises(ValueError, match="p_std"):
+        pretrain_vpm(_cfg(cache, 1, init=str(tmp_path / "base" / "vpm"), p_std=0.0), tmp_path / "bad")
 
 
 def test_text_dropout_rate_and_zeros():

@@ -55,6 +55,10 @@ class PretrainVPMConfig:
     eval_steps: int = 0
     # Recompute UNet activations in the backward pass (diffusers gradient checkpointing; SVD scale).
     gradient_checkpointing: bool = False
+    # Override the training-σ distribution ln σ ~ N(p_mean, p_std²) of `init` (None keeps its stored
+    # `cond.p_mean` / `cond.p_std`); the saved VPM records the values it was trained with.
+    p_mean: float | None = None
+    p_std: float | None = None
     loop: LoopConfig = field(default_factory=lambda: LoopConfig(lr=1e-4))
 
 
@@ -72,6 +76,22 @@ def build_vpm(init: str, vae: str | None = None, seed: int = 0) -> VideoPredicti
         cfg = replace(cfg, vae=vae_config_of(v), cond=replace(cfg.cond, first_latent_scale=1 / v.config.scaling_factor))
         vpm = VideoPredictionModel(vpm.unet, cfg, v)
     return vpm
+
+
+def with_noise_distribution(
+    vpm: VideoPredictionModel, p_mean: float | None, p_std: float | None
+) -> VideoPredictionModel:
+    """The same weights with ln σ ~ N(p_mean, p_std²) for SFT (None keeps the stored value)."""
+    c = vpm.cfg.cond
+    new = replace(c, p_mean=c.p_mean if p_mean is None else p_mean, p_std=c.p_std if p_std is None else p_std)
+    if new == c:
+        return vpm
+    if not new.p_std > 0:
+        raise ValueError(f"p_std must be positive, got {new.p_std}")
+    log.info(
+        "training-σ distribution ln σ ~ N(%g, %g²) (init had N(%g, %g²))", new.p_mean, new.p_std, c.p_mean, c.p_std
+    )
+    return VideoPredictionModel(vpm.unet, replace(vpm.cfg, cond=new), vpm.vae)
 
 
 def cond_from_batch(batch: dict[str, Any], device: torch.device, text_encoder: Any = None) -> dict[str, Tensor]:
@@ -155,7 +175,7 @@ def pretrain_vpm(cfg: PretrainVPMConfig, out: str | Path, resume: bool = False, 
 
     dataset = dataset if dataset is not None else open_latents(cfg.latents, "pretrain-vpm")
     train_n, eval_ds, held = split_heldout(dataset, cfg.heldout_latents, cfg.heldout)
-    vpm = build_vpm(cfg.init, cfg.vae, cfg.loop.seed).to(device)
+    vpm = with_noise_distribution(build_vpm(cfg.init, cfg.vae, cfg.loop.seed), cfg.p_mean, cfg.p_std).to(device)
     params = [p for p in vpm.unet.parameters() if p.requires_grad]
     if cfg.gradient_checkpointing:
         vpm.unet.enable_gradient_checkpointing()
