@@ -2,8 +2,10 @@
 
 Resumable by construction: the randomness of step t (batch indices, σ, ε, dropout masks) comes from a
 generator seeded with (seed, t), so a resumed run replays exactly the steps an uninterrupted run would take.
-Checkpoints (safetensors) hold the trainable weights, the optimizer state, the global torch RNG state and
-the step; they are written to a temporary folder and swapped in, so a killed run never leaves a torn one.
+Checkpoints (safetensors) hold the trainable weights, the optimizer state, the global torch RNG state, the
+step and, with `ema_decay`, the EMA of the trainable weights; they are written to a temporary folder and swapped
+in, so a killed run never leaves a torn one. With an EMA, held-out evaluations and the model a stage saves use
+the EMA weights (EDM and SVD train with one); the checkpoint keeps both, so a resumed run continues both.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from vampo.runlog import RunLog
 log = logging.getLogger(__name__)
 
 CHECKPOINT = "checkpoint"
+EMA_WEIGHTS = "ema.safetensors"
 
 
 @dataclass
@@ -49,6 +52,31 @@ class LoopConfig:
     tensorboard: bool = True  # also write TensorBoard event files
     mixed_precision: str = "no"  # "no" or "bf16" (autocast of the forward pass; GPU-scale presets)
     threads: int = 0  # torch CPU threads during the loop (0 = torch's default); 1 avoids oversubscription on busy CPUs
+    # EMA of the trainable weights, θ_ema ← β·θ_ema + (1 − β)·θ after every step (0 = off; long diffusion runs use
+    # 0.999–0.9999); β warms up as min(ema_decay, (1 + t)/(10 + t)), t = step − 1, diffusers' EMAModel default.
+    ema_decay: float = 0.0
+
+
+def ema_decay_at(loop: LoopConfig, step: int) -> float:
+    """β of the EMA update after (1-based) optimiser step `step`: 0 at the first (a copy), then the warm-up."""
+    t = step - 1
+    return 0.0 if t <= 0 else min(loop.ema_decay, (1 + t) / (10 + t))
+
+
+@torch.no_grad()
+def ema_update(ema: list[Tensor], params: list[nn.Parameter], beta: float) -> None:
+    """θ_ema ← β·θ_ema + (1 − β)·θ, in place."""
+    for e, p in zip(ema, params, strict=True):
+        e.lerp_(p.detach().to(e.dtype), 1.0 - beta)
+
+
+@torch.no_grad()
+def swap_weights(ema: list[Tensor], params: list[nn.Parameter]) -> None:
+    """Exchange the EMA and the live weights in place (twice restores both)."""
+    for e, p in zip(ema, params, strict=True):
+        tmp = p.detach().clone()
+        p.copy_(e)
+        e.copy_(tmp)
 
 
 def pick_device(name: str) -> torch.device:
@@ -86,8 +114,15 @@ def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, Tensor], d
     return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
 
 
-def save_checkpoint(out: Path, step: int, module: nn.Module, opt: torch.optim.Optimizer, extra: dict | None = None):
-    """out/checkpoint/{weights,optimizer,rng}.safetensors + state.json, swapped in atomically."""
+def save_checkpoint(
+    out: Path,
+    step: int,
+    module: nn.Module,
+    opt: torch.optim.Optimizer,
+    extra: dict | None = None,
+    ema: dict[str, Tensor] | None = None,
+):
+    """out/checkpoint/{weights,optimizer,rng[,ema]}.safetensors + state.json, swapped in atomically."""
     tmp = out / (CHECKPOINT + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -101,6 +136,8 @@ def save_checkpoint(out: Path, step: int, module: nn.Module, opt: torch.optim.Op
     if torch.cuda.is_available():
         rng.update({f"cuda{i}": s for i, s in enumerate(torch.cuda.get_rng_state_all())})
     save_file(rng, str(tmp / "rng.safetensors"))
+    if ema is not None:
+        save_file({k: v.detach().cpu().contiguous().clone() for k, v in ema.items()}, str(tmp / EMA_WEIGHTS))
     (tmp / "state.json").write_text(json.dumps({"step": step, "optimizer": opt_meta, **(extra or {})}, indent=1))
     final = out / CHECKPOINT
     old = out / (CHECKPOINT + ".old")
@@ -108,6 +145,21 @@ def save_checkpoint(out: Path, step: int, module: nn.Module, opt: torch.optim.Op
         final.rename(old)
     tmp.rename(final)
     shutil.rmtree(old, ignore_errors=True)
+
+
+def load_ema(out: Path, ema: dict[str, Tensor]) -> None:
+    """Fill `ema` (name → tensor) from out/checkpoint/ema.safetensors; errors name the file and the keys."""
+    path = out / CHECKPOINT / EMA_WEIGHTS
+    if not path.is_file():
+        raise FileNotFoundError(f"cannot resume with loop.ema_decay > 0: missing {path} (the run had no EMA)")
+    stored = load_file(str(path))
+    missing, extra = sorted(set(ema) - set(stored)), sorted(set(stored) - set(ema))
+    if missing or extra:
+        raise ValueError(f"{path}: EMA keys do not match the trained weights (missing {missing}, unexpected {extra})")
+    for k, v in ema.items():
+        if tuple(stored[k].shape) != tuple(v.shape):
+            raise ValueError(f"{path}: {k} has shape {tuple(stored[k].shape)}, expected {tuple(v.shape)}")
+        v.copy_(stored[k])
 
 
 def load_checkpoint(out: Path, module: nn.Module, opt: torch.optim.Optimizer) -> int:
@@ -192,11 +244,17 @@ def _train_loop(loop, module, params, step_fn, out, run_cfg, resume, desc, eval_
     learning_rate(loop, 0)  # names a bad loop.lr_schedule before any work
     if loop.mixed_precision not in ("no", "bf16"):
         raise ValueError(f"loop.mixed_precision must be 'no' or 'bf16', got {loop.mixed_precision!r}")
+    if not 0.0 <= loop.ema_decay < 1.0:
+        raise ValueError(f"loop.ema_decay must be in [0, 1), got {loop.ema_decay}")
     opt = torch.optim.AdamW(params, lr=loop.lr, weight_decay=loop.weight_decay)
+    ema_names = _param_names(module, params) if loop.ema_decay > 0 else []
+    ema = [p.detach().clone() for p in params] if loop.ema_decay > 0 else []
     start = 0
     if resume:
         if (out / CHECKPOINT).exists():
             start = load_checkpoint(out, module, opt)
+            if ema:
+                load_ema(out, dict(zip(ema_names, ema, strict=True)))
             log.info("resumed %s from step %d", out, start)
         else:
             log.warning("--resume given but %s has no checkpoint; starting from step 0", out)
@@ -222,6 +280,8 @@ def _train_loop(loop, module, params, step_fn, out, run_cfg, resume, desc, eval_
         opt.step()
         seen += items
         done = step + 1
+        if ema:
+            ema_update(ema, params, ema_decay_at(loop, done))
         if done % loop.log_every == 0 or done == loop.steps:
             dt = time.perf_counter() - t0
             last = {
@@ -233,12 +293,27 @@ def _train_loop(loop, module, params, step_fn, out, run_cfg, resume, desc, eval_
             last.update(metrics)
             if eval_fn is not None and eval_every and (done % eval_every == 0 or done == loop.steps):
                 module.eval()
+                if ema:
+                    swap_weights(ema, params)
                 last.update(eval_fn(done))
+                if ema:
+                    swap_weights(ema, params)
                 module.train()
             runlog.log(done, **last)
             bar.set_postfix(loss=f"{float(loss.detach()):.4f}", it_s=f"{seen / max(dt, 1e-9):.1f}")
         if done % loop.checkpoint_every == 0 or done == loop.steps:
-            save_checkpoint(out, done, module, opt)
+            save_checkpoint(out, done, module, opt, ema=dict(zip(ema_names, ema, strict=True)) if ema else None)
     module.eval()
+    if ema:  # the stage saves what `module` holds: the EMA weights (the checkpoint keeps the live ones)
+        swap_weights(ema, params)
     runlog.close()
     return last
+
+
+def _param_names(module: nn.Module, params: list[nn.Parameter]) -> list[str]:
+    """The state-dict names of `params` inside `module` (the EMA file's keys)."""
+    names = {id(p): n for n, p in module.named_parameters()}
+    missing = [i for i, p in enumerate(params) if id(p) not in names]
+    if missing:
+        raise ValueError(f"trainable params {missing} are not parameters of the checkpointed module")
+    return [names[id(p)] for p in params]
