@@ -58,6 +58,22 @@ def test_train_agm_and_resume(tmp_path):
         train_agm(replace(cfg(2), vpm=str(tmp_path / "missing")), tmp_path / "b")
 
 
+def test_ema_policy_is_what_the_stage_saves(tmp_path):
+    _vpm_and_cache(tmp_path, 8)
+    loop = LoopConfig(steps=3, batch_size=2, log_every=1, checkpoint_every=10, device="cpu", tensorboard=False,
+                      threads=1, lr=1e-2, ema_decay=0.5)  # fmt: skip
+    train_agm(
+        TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=0, loop=loop), tmp_path / "a"
+    )
+    ema = load_file(str(tmp_path / "a" / "checkpoint" / "ema.safetensors"))
+    live = load_file(str(tmp_path / "a" / "checkpoint" / "weights.safetensors"))
+    policy = VideoActionPolicy.from_pretrained(tmp_path / "a" / "policy", expected=TINY_POLICY)
+    saved = {f"{m}.{k}": v for m in ("video_former", "agm") for k, v in getattr(policy, m).named_parameters()}
+    assert saved.keys() == ema.keys()
+    assert all(torch.equal(saved[k], ema[k]) for k in ema)  # the saved heads are the EMA ...
+    assert any(not torch.equal(live[k], ema[k]) for k in ema)  # ... not the live weights
+
+
 def test_feature_cache_matches_the_vpm_and_init_copies_the_heads(tmp_path):
     from vampo.data.latents import LatentDataset
     from vampo.pipeline.train_agm import _inputs, extract_features
