@@ -247,14 +247,15 @@ def _train_loop(loop, module, params, step_fn, out, run_cfg, resume, desc, eval_
     if not 0.0 <= loop.ema_decay < 1.0:
         raise ValueError(f"loop.ema_decay must be in [0, 1), got {loop.ema_decay}")
     opt = torch.optim.AdamW(params, lr=loop.lr, weight_decay=loop.weight_decay)
-    ema_names = _param_names(module, params) if loop.ema_decay > 0 else []
-    ema = [p.detach().clone() for p in params] if loop.ema_decay > 0 else []
+    ema: dict[str, Tensor] = {}  # name in `module`'s state dict → EMA, in the order of `params`; empty when off
+    if loop.ema_decay > 0:
+        ema = {n: p.detach().clone() for n, p in zip(_param_names(module, params), params, strict=True)}
     start = 0
     if resume:
         if (out / CHECKPOINT).exists():
             start = load_checkpoint(out, module, opt)
             if ema:
-                load_ema(out, dict(zip(ema_names, ema, strict=True)))
+                load_ema(out, ema)
             log.info("resumed %s from step %d", out, start)
         else:
             log.warning("--resume given but %s has no checkpoint; starting from step 0", out)
@@ -281,7 +282,7 @@ def _train_loop(loop, module, params, step_fn, out, run_cfg, resume, desc, eval_
         seen += items
         done = step + 1
         if ema:
-            ema_update(ema, params, ema_decay_at(loop, done))
+            ema_update(list(ema.values()), params, ema_decay_at(loop, done))
         if done % loop.log_every == 0 or done == loop.steps:
             dt = time.perf_counter() - t0
             last = {
@@ -294,18 +295,18 @@ def _train_loop(loop, module, params, step_fn, out, run_cfg, resume, desc, eval_
             if eval_fn is not None and eval_every and (done % eval_every == 0 or done == loop.steps):
                 module.eval()
                 if ema:
-                    swap_weights(ema, params)
+                    swap_weights(list(ema.values()), params)
                 last.update(eval_fn(done))
                 if ema:
-                    swap_weights(ema, params)
+                    swap_weights(list(ema.values()), params)
                 module.train()
             runlog.log(done, **last)
             bar.set_postfix(loss=f"{float(loss.detach()):.4f}", it_s=f"{seen / max(dt, 1e-9):.1f}")
         if done % loop.checkpoint_every == 0 or done == loop.steps:
-            save_checkpoint(out, done, module, opt, ema=dict(zip(ema_names, ema, strict=True)) if ema else None)
+            save_checkpoint(out, done, module, opt, ema=ema or None)
     module.eval()
     if ema:  # the stage saves what `module` holds: the EMA weights (the checkpoint keeps the live ones)
-        swap_weights(ema, params)
+        swap_weights(list(ema.values()), params)
     runlog.close()
     return last
 

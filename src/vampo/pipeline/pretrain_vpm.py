@@ -87,7 +87,7 @@ def with_noise_distribution(
     if new == c:
         return vpm
     if not new.p_std > 0:
-        raise ValueError(f"p_std must be positive, got {new.p_std}")
+        raise ValueError(f"pretrain-vpm config key 'p_std' must be positive, got {new.p_std}")
     log.info(
         "training-σ distribution ln σ ~ N(%g, %g²) (init had N(%g, %g²))", new.p_mean, new.p_std, c.p_mean, c.p_std
     )
