@@ -65,9 +65,10 @@ def ema_decay_at(loop: LoopConfig, step: int) -> float:
 
 @torch.no_grad()
 def ema_update(ema: list[Tensor], params: list[nn.Parameter], beta: float) -> None:
-    """θ_ema ← β·θ_ema + (1 − β)·θ, in place."""
-    for e, p in zip(ema, params, strict=True):
-        e.lerp_(p.detach().to(e.dtype), 1.0 - beta)
+    """θ_ema ← β·θ_ema + (1 − β)·θ, in place: one fused call over all tensors (it runs after every step)."""
+    if len(ema) != len(params):
+        raise ValueError(f"{len(ema)} EMA tensors for {len(params)} trainable params")
+    torch._foreach_lerp_(ema, [p.detach() for p in params], 1.0 - beta)
 
 
 @torch.no_grad()
@@ -250,6 +251,7 @@ def _train_loop(loop, module, params, step_fn, out, run_cfg, resume, desc, eval_
     ema: dict[str, Tensor] = {}  # name in `module`'s state dict → EMA, in the order of `params`; empty when off
     if loop.ema_decay > 0:
         ema = {n: p.detach().clone() for n, p in zip(_param_names(module, params), params, strict=True)}
+    ema_tensors = list(ema.values())  # the same tensors (load_ema fills them in place), listed once for the hot loop
     start = 0
     if resume:
         if (out / CHECKPOINT).exists():
@@ -282,7 +284,7 @@ def _train_loop(loop, module, params, step_fn, out, run_cfg, resume, desc, eval_
         seen += items
         done = step + 1
         if ema:
-            ema_update(list(ema.values()), params, ema_decay_at(loop, done))
+            ema_update(ema_tensors, params, ema_decay_at(loop, done))
         if done % loop.log_every == 0 or done == loop.steps:
             dt = time.perf_counter() - t0
             last = {
@@ -295,10 +297,10 @@ def _train_loop(loop, module, params, step_fn, out, run_cfg, resume, desc, eval_
             if eval_fn is not None and eval_every and (done % eval_every == 0 or done == loop.steps):
                 module.eval()
                 if ema:
-                    swap_weights(list(ema.values()), params)
+                    swap_weights(ema_tensors, params)
                 last.update(eval_fn(done))
                 if ema:
-                    swap_weights(list(ema.values()), params)
+                    swap_weights(ema_tensors, params)
                 module.train()
             runlog.log(done, **last)
             bar.set_postfix(loss=f"{float(loss.detach()):.4f}", it_s=f"{seen / max(dt, 1e-9):.1f}")
@@ -306,7 +308,7 @@ def _train_loop(loop, module, params, step_fn, out, run_cfg, resume, desc, eval_
             save_checkpoint(out, done, module, opt, ema=ema or None)
     module.eval()
     if ema:  # the stage saves what `module` holds: the EMA weights (the checkpoint keeps the live ones)
-        swap_weights(list(ema.values()), params)
+        swap_weights(ema_tensors, params)
     runlog.close()
     return last
 
