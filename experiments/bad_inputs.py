@@ -87,6 +87,15 @@ def _vpm_without(fx: Fixtures, d: Path, key: str) -> Path:
     return out
 
 
+def _vpp_inputs(d: Path, model: dict | None = None, args: object = None) -> None:
+    """Empty `svd/` and `clip/` folders and a VPP-style `last.pt` holding `model` (and `args`)."""
+    import torch
+
+    (d / "svd").mkdir()
+    (d / "clip").mkdir()
+    torch.save({"model": model or {}, "args": args}, d / "last.pt")
+
+
 def cases(fx: Fixtures) -> list[Case]:
     s, c, v = str(fx.split), str(fx.cache), str(fx.vpm)
     toy = ["post-train", "--preset", "smoke", "loop.progress=false", "toy.pretrain.steps=1", "eval_size=1",
@@ -109,6 +118,31 @@ def cases(fx: Fixtures) -> list[Case]:
         from vampo.cli import main
 
         main([*toy, "--out", str(d / "run")])
+
+    def conv(d: Path) -> list[str]:
+        return ["convert", "vpp", "--svd", str(d / "svd"), "--policy", str(d / "last.pt"), "--clip", str(d / "clip"),
+                "--out", str(d / "out")]  # fmt: skip
+
+    def torch_zeros():
+        import torch
+
+        return torch.zeros(2)
+
+    def torn_pt(d: Path) -> None:
+        _vpp_inputs(d, {"Video_Former.latents": torch_zeros()})
+        (d / "last.pt").write_bytes((d / "last.pt").read_bytes()[:100])
+
+    def payload_pt(d: Path) -> None:
+        class Payload:
+            def __reduce__(self):
+                return (Path.touch, (d / "PWNED",))
+
+        _vpp_inputs(d, {"Video_Former.latents": torch_zeros()}, Payload())
+
+    def foreign_out(d: Path) -> None:
+        _vpp_inputs(d)
+        (d / "out").mkdir()
+        (d / "out" / "mine.txt").write_text("keep")
 
     def truncated_frame(d: Path) -> None:
         split = _copy_split(fx, d)
@@ -291,6 +325,17 @@ def cases(fx: Fixtures) -> list[Case]:
              "'projection_dim'"),
         Case("er latents missing", lambda d: ["analyze", "er", "--preset", "smoke", "--out", str(d / "run"),
                                               "latents=/nope/cache"], "/nope/cache"),
+        # ---- convert vpp
+        Case("convert svd missing", lambda d: ["convert", "vpp", "--svd", "/nope/svd", "--policy", str(d / "last.pt"),
+                                               "--clip", str(d / "clip"), "--out", str(d / "out")], "/nope/svd",
+             setup=lambda d: _vpp_inputs(d)),
+        Case("convert truncated .pt", conv, "not a torch.save zip archive", setup=torn_pt),
+        Case("convert code in .pt", conv, "refused to unpickle", setup=payload_pt),
+        Case("convert unexpected key", conv, "unexpected key(s) head.weight",
+             setup=lambda d: _vpp_inputs(d, {"Video_Former.latents": torch_zeros(), "head.weight": torch_zeros()})),
+        Case("convert missing module", conv, "no keys under model.inner_model.",
+             setup=lambda d: _vpp_inputs(d, {"Video_Former.latents": torch_zeros()})),
+        Case("convert into a foreign folder", conv, "not empty", setup=foreign_out, untouched="out"),
         # ---- demo and ablate
         Case("demo unknown env", stage("demo", "env=mars"), "unknown environment 'mars'"),
         Case("demo base missing", stage("demo", "base=/nope/policy"), "/nope/policy"),

@@ -110,3 +110,45 @@ def test_svd_feature_shapes_on_meta():
     assert d.shape == (1, 16, 4, 32, 32)
     assert cap.features.shape == (1, 16, 2560, 16, 16) == (1, 16, SVD_VPM.feature_dim, 16, 16)
     assert feature_tokens(cap.features).shape == (1, 16, 256, 2560)
+
+
+def test_feature_extraction_stops_after_the_last_captured_block(tiny_vpm, make_cond):
+    """VPP's step_unet: the up path ends after up_blocks[1]; the captured tensors equal a full forward's."""
+    cond = make_cond(2)
+    x = tiny_vpm.initial_noise(2, torch.Generator().manual_seed(3))
+    calls: list[str] = []
+    unet = tiny_vpm.unet
+    named = [(f"up{i}", b) for i, b in enumerate(unet.up_blocks)] + [("conv_out", unet.conv_out)]
+    hs = [m.register_forward_hook(lambda *_, n=n: calls.append(n)) for n, m in named]
+    try:
+        with torch.no_grad():
+            early = first_step(tiny_vpm, cond, x=x, features_only=True)
+            assert calls == ["up0", "up1"] and early.denoised is None  # up_blocks[2] and conv_out never ran
+            calls.clear()
+            full = first_step(tiny_vpm, cond, x=x)
+            assert calls == ["up0", "up1", "up2", "conv_out"]
+    finally:
+        for h in hs:
+            h.remove()
+    assert torch.equal(early.features, full.features)
+    with torch.no_grad():
+        tokens = camera_tokens(tiny_vpm, [cond["first_latent"]], cond["text"], torch.Generator().manual_seed(0))
+    assert tokens.shape == (2, 8, 256, 96)
+    assert not unet._forward_hooks and all(not b._forward_hooks for b in unet.up_blocks)
+
+
+def test_vpp_upsamples_by_nearest(make_cond):
+    """The svd preset (VPP) brings up_blocks[0] to 16² by nearest neighbour, the tiny preset by bilinear."""
+    from dataclasses import replace
+
+    assert SVD_VPM.cond.feature_resize == "nearest" and TINY_VPM.cond.feature_resize == "bilinear"
+    torch.manual_seed(0)
+    cfg = replace(TINY_VPM, cond=replace(TINY_VPM.cond, feature_resize="nearest"))
+    vpm = VideoPredictionModel.from_config(cfg, with_vae=False).eval()
+    outs = {}
+    h = vpm.unet.up_blocks[0].register_forward_hook(lambda m, a, o: outs.__setitem__(0, o))
+    with torch.no_grad():
+        f = first_step(vpm, make_cond(1), torch.Generator().manual_seed(0), features_only=True).features
+    h.remove()
+    up0 = outs[0].repeat_interleave(2, dim=-1).repeat_interleave(2, dim=-2)  # (F, 64, 16, 16), each value 2 × 2
+    assert torch.equal(f[0, :, :64], up0)

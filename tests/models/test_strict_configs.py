@@ -167,8 +167,16 @@ def test_ints_for_floats_and_lists_for_tuples_are_read_as_written():
 
 
 def test_legacy_keys_may_be_absent_and_mean_the_old_behaviour(caplog):
-    """num_tokens / proprio_dim predate nothing shipped but older heads lack them: absent = 0 (as before)."""
-    assert LEGACY_OPTIONAL == {VideoFormerConfig: {"num_tokens"}, AGMConfig: {"proprio_dim"}}
+    """Keys newer than some written heads: absent = the behaviour of that time (num_tokens 0, arch vampo, …)."""
+    assert LEGACY_OPTIONAL == {
+        VideoFormerConfig: {"num_tokens", "arch"},
+        PolicyConfig: {"goal"},
+        AGMConfig: {"proprio_dim", "arch", "schedule", "sigma_density", "attn_dropout", "resid_dropout", "mlp_dropout"},
+    }
+    agm = config_to_dict(AGMConfig())
+    for k in LEGACY_OPTIONAL[AGMConfig]:
+        del agm[k]
+    assert config_from_json(AGMConfig, agm, "agm.json") == AGMConfig()
     vf = config_to_dict(VideoFormerConfig(num_tokens=32))
     del vf["num_tokens"]
     with caplog.at_level("WARNING"):

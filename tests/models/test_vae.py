@@ -32,7 +32,7 @@ def test_encode_decode_shapes_and_scaling(cfg):
     x = torch.rand(1, 2, 3, 64, 64) * 2 - 1
     with torch.no_grad():
         z = encode_video(vae, x)
-        assert z.shape == (1, 2, 4, 16, 16) == (1, 2, cfg.latent_channels, cfg.latent_size, cfg.latent_size)
+        assert z.shape == (1, 2, 4, 16, 16) == (1, 2, cfg.latent_channels, 64 // cfg.downsample, 64 // cfg.downsample)
         raw = vae.encode(x[0]).latent_dist.mode()
         assert torch.allclose(z[0], raw * cfg.scaling_factor)  # stored latents are × scaling factor
         y = decode(vae, z)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
+import pytest
 import torch
 
 from vampo.data.latents import LatentDataset
@@ -14,9 +17,13 @@ from vampo.pipeline.encode import EncodeConfig, encode
 def test_encode_writes_scaled_latents(tmp_path):
     torch.manual_seed(0)
     vae = build_vae(VAEConfig(scaling_factor=0.5)).eval()
-    vae.save_pretrained(tmp_path / "vpm" / "vae")  # a VPM folder: its vae/ is used
+    vae.save_pretrained(tmp_path / "vpm" / "vae")  # a folder holding vae/: its vae/ is used
     ds = SyntheticWindows(n=5, num_frames=2, size=48)
     cfg = EncodeConfig(vae=str(tmp_path / "vpm"), shard_size=4, batch_size=2, limit=3, device="cpu")
+    with pytest.raises(ValueError, match="'image_size' is 0 .* bare VAE folder"):
+        encode(cfg, tmp_path / "cache0", dataset=ds)
+    assert not (tmp_path / "cache0").exists()  # nothing written
+    cfg = replace(cfg, image_size=64)
     encode(cfg, tmp_path / "cache", dataset=ds)
     cache = LatentDataset(tmp_path / "cache")
     assert len(cache) == 3
@@ -46,8 +53,8 @@ def test_pad_end_encodes_a_window_at_every_annotated_frame(tmp_path):
     w.add_episode(ep, [(0, 4, "open the drawer", "open_drawer"), (5, 8, "turn on the led", "turn_on_led")], "A")
     w.flush(Enc())
     build_vae(VAEConfig()).save_pretrained(tmp_path / "vae")
-    cfg = EncodeConfig(data=str(tmp_path / "split"), vae=str(tmp_path / "vae"), num_frames=8, frame_stride=4,
-                       shard_size=4, device="cpu")  # fmt: skip
+    cfg = EncodeConfig(data=str(tmp_path / "split"), vae=str(tmp_path / "vae"), image_size=64, num_frames=8,
+                       frame_stride=4, shard_size=4, device="cpu")  # fmt: skip
     with pytest.raises(ValueError, match="no windows"):  # 28-step clips do not fit 5- and 4-frame subtasks
         encode(cfg, tmp_path / "plain")
     cfg.pad_end = True

@@ -245,6 +245,32 @@ class SelfcheckCommand(Command):
         return 0 if ok else 1
 
 
+@dataclass
+class ConvertVPPCommand(Command):
+    name: str = "vpp"
+    help: str = "convert VPP's (or VAMPO's) released checkpoint into a vampo policy folder"
+    group: str = "convert"
+    group_help: str = "convert released checkpoints into vampo's layout"
+    description: str | None = (
+        "Reads the SVD pipeline folder (unet/, vae/), VPP's policy .pt ({'model': state_dict, 'args': cfg}; its "
+        "hydra config is read without running code) and the CLIP text folder VPP was given as text_encoder_path; "
+        "writes a self-contained policy folder (VideoActionPolicy.from_pretrained(OUT))."
+    )
+
+    def add_arguments(self, p: argparse.ArgumentParser) -> None:
+        p.add_argument("--svd", required=True, help="diffusers StableVideoDiffusionPipeline folder (unet/, vae/)")
+        p.add_argument("--policy", required=True, help="VPP's policy checkpoint (last.pt or {step}_{loss}.pt)")
+        p.add_argument("--clip", required=True, help="local CLIP text model folder (clip-vit-base-patch32)")
+        p.add_argument("--out", required=True, help="new policy folder to write")
+
+    def run(self, args: argparse.Namespace) -> Any:
+        from vampo.models.vpp.convert import CONVERSION_JSON, convert_vpp_checkpoint
+
+        out = convert_vpp_checkpoint(args.policy, args.svd, args.clip, args.out)
+        record = json.loads((out / CONVERSION_JSON).read_text())
+        return {"out": str(out), "mapped": record["mapped"], "dropped": len(record["dropped"])}
+
+
 # ---- the registry ----------------------------------------------------------------------------------------------
 
 P = "vampo.pipeline."
@@ -252,6 +278,7 @@ COMMANDS: list[Command] = [
     SelfcheckCommand(),
     GenerateCommand(),
     CheckCommand(),
+    ConvertVPPCommand(),
     StageCommand("encode", P + "encode", "EncodeConfig", "encode", "encode a CALVIN-layout split into a latent cache",
                  summary=_out),  # fmt: skip
     StageCommand("train-vae", P + "train_vae", "TrainVAEConfig", "train_vae", "train the tiny VAE on frames"),

@@ -1,6 +1,6 @@
 # vampo post-train --preset svd --vpm PATH --latents PATH: paper settings at SVD/VPP scale (GPUs, e.g.
 # torchrun --nproc_per_node 8 -m vampo post-train --preset svd --vpm ckpt/vpp_vpm --latents cache/abc --out runs/grpo).
-policy: tiny_vpm  # replace with --vpm PATH (diffusers-layout VPP checkpoint)
+policy: tiny_vpm  # replace with --vpm PATH (a converted VPP policy's vpm/, or a VPM folder)
 eval_size: 64
 grpo:
   group_size: 8          # paper Table S2

@@ -1,6 +1,6 @@
 # vampo pretrain-vpm --preset svd init=SVD_OR_VPP_DIR latents=CACHE: SVD-scale fine-tuning (GPUs; VPP: lr 1e-4).
 init: svd  # fresh SVD-size UNet; pass init=DIR to fine-tune a released SVD/VPP checkpoint
-clip_path: clip-vit-base-patch32  # local CLIP text model folder (override with clip_path=DIR)
+clip_path: null  # the VPM folder's text_encoder/ (a converted VPP checkpoint); else clip_path=DIR (clip-vit-base-patch32)
 text_dropout: 0.05
 heldout: 64
 loop:

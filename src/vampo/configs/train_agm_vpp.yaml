@@ -1,6 +1,7 @@
 # vampo train-agm --preset vpp vpm=VPP_DIR latents=CACHE: VPP-scale Video Former + AGM (GPUs; paper: ~10 epochs).
 policy: vpp
-clip_path: clip-vit-base-patch32  # local CLIP text model folder (override with clip_path=DIR)
+clip_path: null  # the VPM folder's text_encoder/ (a converted VPP checkpoint); else clip_path=DIR (clip-vit-base-patch32)
+goal_encoder: null  # without init: a converted VPP policy folder, whose goal_encoder/ embeds the goals
 heldout: 256
 save_vpm: false
 loop:

@@ -7,6 +7,7 @@ from vampo.diffusion.edm import (
     Preconditioning,
     denoising_loss,
     loss_weight,
+    sample_log_logistic_sigmas,
     sample_training_sigmas,
     scalings,
 )
@@ -24,7 +25,7 @@ from vampo.diffusion.samplers import (
     step_log_prob,
     to_d,
 )
-from vampo.diffusion.schedules import check_sigmas, karras_sigmas
+from vampo.diffusion.schedules import check_sigmas, exponential_sigmas, karras_sigmas
 
 __all__ = [
     "EDM_DEFAULT",
@@ -40,11 +41,13 @@ __all__ = [
     "denoising_loss",
     "euler_sample",
     "euler_step",
+    "exponential_sigmas",
     "gaussian_log_prob",
     "get_ancestral_step",
     "hybrid_sample",
     "karras_sigmas",
     "loss_weight",
+    "sample_log_logistic_sigmas",
     "sample_training_sigmas",
     "scalings",
     "step_log_prob",

@@ -4,11 +4,12 @@
 
 for three parameterisations of F: x0 (F predicts the clean sample), eps (F predicts the noise) and
 v (F predicts v; Stable Video Diffusion with σ_data = 1). Also the EDM training-σ distribution
-(log-normal) and loss weight λ(σ) = (σ² + σ_data²)/(σ·σ_data)².
+(log-normal; VPP's truncated log-logistic for its action head) and loss weight λ(σ) = (σ² + σ_data²)/(σ·σ_data)².
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -101,6 +102,33 @@ def sample_training_sigmas(
     """ln σ ~ N(P_mean, P_std²) (EDM eq. of Table 1, "training"); shape (n,)."""
     z = torch.randn(n, generator=generator, device=device)
     return (pre.p_mean + pre.p_std * z).exp()
+
+
+def sample_log_logistic_sigmas(
+    n: int,
+    loc: float,
+    scale: float,
+    sigma_min: float,
+    sigma_max: float,
+    generator: torch.Generator | None = None,
+    device: torch.device | str | None = None,
+) -> Tensor:
+    """σ = exp(loc + s·logit(u)), u ~ U[F(σ_min), F(σ_max)), F(σ) = sigmoid((ln σ − loc)/s): VPP's rand_log_logistic."""
+    # The log-logistic density truncated to [σ_min, σ_max] by inverse-CDF sampling; float64 inside, float32 out,
+    # as VPP does. VPP trains its action head with loc = ln σ_data, scale 0.5, σ ∈ [0.001, 80].
+    if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+        raise ValueError(f"n must be a non-negative integer, got {n!r}")
+    if not (math.isfinite(loc) and math.isfinite(scale) and scale > 0):
+        raise ValueError(f"need a finite loc and a finite scale > 0, got loc={loc}, scale={scale}")
+    if not (math.isfinite(sigma_min) and math.isfinite(sigma_max) and 0 < sigma_min < sigma_max):
+        raise ValueError(f"need 0 < sigma_min < sigma_max, got sigma_min={sigma_min}, sigma_max={sigma_max}")
+
+    def cdf(sigma: float) -> float:
+        return 1.0 / (1.0 + math.exp(-(math.log(sigma) - loc) / scale))
+
+    lo, hi = cdf(sigma_min), cdf(sigma_max)
+    u = torch.rand(n, generator=generator, device=device, dtype=torch.float64) * (hi - lo) + lo
+    return (u.logit() * scale + loc).exp().to(torch.float32)
 
 
 def loss_weight(sigma: Tensor, pre: Preconditioning) -> Tensor:

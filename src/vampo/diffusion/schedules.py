@@ -59,3 +59,27 @@ def check_sigmas(sigmas: Tensor) -> None:
             f"sigmas must be strictly decreasing; sigmas[{i}]={float(sigmas[i])} <= sigmas[{i + 1}]="
             f"{float(sigmas[i + 1])}"
         )
+
+
+def exponential_sigmas(
+    num_steps: int,
+    sigma_min: float,
+    sigma_max: float,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> Tensor:
+    """σ_i = exp(ln σ_max + i/(n−1)·(ln σ_min − ln σ_max)), then 0: (n+1,) (VPP's get_sigmas_exponential)."""
+    # num_steps == 1 gives [σ_max, 0], as VPP's torch.linspace does.
+    if not isinstance(num_steps, int) or isinstance(num_steps, bool) or num_steps < 1:
+        raise ValueError(f"num_steps must be a positive integer, got {num_steps!r}")
+    if not (math.isfinite(sigma_min) and math.isfinite(sigma_max) and 0 < sigma_min < sigma_max):
+        raise ValueError(f"need 0 < sigma_min < sigma_max, got sigma_min={sigma_min}, sigma_max={sigma_max}")
+    # float64 then one rounding to `dtype`: VPP computes in float32, which differs by a few ulp at most.
+    log_sigmas = torch.linspace(math.log(sigma_max), math.log(sigma_min), num_steps, dtype=torch.float64)
+    sigmas = torch.cat([log_sigmas.exp(), log_sigmas.new_zeros(1)]).to(dtype)
+    if not bool((sigmas[1:] < sigmas[:-1]).all()):
+        raise ValueError(
+            f"{num_steps} steps between sigma_min={sigma_min} and sigma_max={sigma_max} are not strictly "
+            f"decreasing in {dtype}; use fewer steps or a wider range"
+        )
+    return sigmas.to(device) if device is not None else sigmas

@@ -9,12 +9,18 @@ import numpy as np
 import torch
 
 
+def uses_sentence_embeddings(policy: Any) -> bool:
+    """Whether `policy` reads MiniLM sentence embeddings (`lang_emb`) rather than instruction strings (CLIP)."""
+    return getattr(getattr(policy, "text_encoder", None), "kind", "minilm") != "clip"
+
+
 class PolicyController:
-    """A learned policy with `predict_actions(obs_batch, lang_emb_batch, generator) -> (B, K, 7)`.
+    """A learned policy with `predict_actions(obs_batch, lang_batch, generator) -> (B, K, 7)`.
 
     `instruction(task)` is the sentence the environment gives the policy for a (sub)task (the tabletop's evaluation
-    paraphrases, MetaWorld's task sentences, CALVIN's validation annotations); each is embedded once per subtask.
-    Only the envs that need a new chunk are passed to the policy, in one batched call.
+    paraphrases, MetaWorld's task sentences, CALVIN's validation annotations); the policy reads it as the string
+    (CLIP-conditioned policies) or as its MiniLM embedding from `encoder`, computed once per subtask. Only the
+    envs that need a new chunk are passed to the policy, in one batched call.
     """
 
     def __init__(self, policy: Any, n: int, encoder: Any, cameras: Sequence[str], instruction: Callable[[str], str],
@@ -22,21 +28,30 @@ class PolicyController:
         self.policy = policy
         self.encoder = encoder
         self.cameras = tuple(cameras)
-        self.lang = np.zeros((n, encoder.dim), np.float32)
+        self.embed = uses_sentence_embeddings(policy)
+        if self.embed and encoder is None:
+            raise ValueError("this policy reads sentence embeddings (lang_emb): pass a sentence encoder")
+        self.lang = np.zeros((n, encoder.dim), np.float32) if self.embed else None
+        self.texts = [""] * n
         self.generator = torch.Generator().manual_seed(seed)
         self._instruction = instruction
 
     def begin(self, state: Mapping[str, np.ndarray], tasks: Sequence[str | None], mask: np.ndarray) -> None:
         idx = np.flatnonzero(mask)
         if idx.size:
-            self.lang[idx] = self.encoder.encode([self._instruction(tasks[i]) for i in idx])
+            texts = [self._instruction(tasks[i]) for i in idx]
+            for i, t in zip(idx, texts, strict=True):
+                self.texts[i] = t
+            if self.embed:
+                self.lang[idx] = self.encoder.encode(texts)
 
     def act(self, obs: Mapping[str, np.ndarray], state: Mapping[str, np.ndarray], mask: np.ndarray) -> np.ndarray:
         idx = np.flatnonzero(mask)
         batch = {cam: obs[cam][idx] for cam in self.cameras}
         if "robot_obs" in obs:  # proprioception, for heads that read it
             batch["robot_obs"] = np.asarray(obs["robot_obs"])[idx]
-        chunk = self.policy.predict_actions(batch, self.lang[idx], self.generator)  # (b, K, 7)
+        lang = self.lang[idx] if self.embed else [self.texts[i] for i in idx]
+        chunk = self.policy.predict_actions(batch, lang, self.generator)  # (b, K, 7)
         chunk = chunk.detach().cpu().numpy() if isinstance(chunk, torch.Tensor) else np.asarray(chunk)
         out = np.zeros((mask.shape[0], chunk.shape[1], 7), np.float32)
         out[idx] = chunk

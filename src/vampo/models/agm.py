@@ -4,16 +4,29 @@
     decoder: [σ token ‖ c_in·a_σ tokens] (B, 1 + K, D), self-attn + cross-attn to context → F_θ (B, K, 7)
     D_θ(a; σ) = c_skip·a + c_out·F_θ   (EDM Table 1, σ_data 0.5)
 
-Sampling: the probability-flow ODE with Euler steps on a Karras schedule (DDIM ≡ Euler in EDM form),
-10 deterministic steps from a_T = σ_max·ε; the final step lands on D(·; σ_min), clipped to [−1, 1].
+Sampling: the probability-flow ODE with Euler steps on a Karras (or VPP's exponential) schedule (DDIM ≡ Euler
+in EDM form), 10 deterministic steps from a_T = σ_max·ε; the final step lands on D(·; σ_min), clipped to [−1, 1].
+`arch: vpp` swaps the raw network for VPP's `DiffusionTransformer` (vampo.models.vpp), with the same wrapper, and
+returns the chunk unclipped as VPP does.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor, nn
 
-from vampo.diffusion import EDMDenoiser, Preconditioning, denoising_loss, euler_sample, karras_sigmas
+from vampo.diffusion import (
+    EDMDenoiser,
+    Preconditioning,
+    denoising_loss,
+    euler_sample,
+    exponential_sigmas,
+    karras_sigmas,
+    sample_log_logistic_sigmas,
+    sample_training_sigmas,
+)
 from vampo.models.layers import Block, fourier_embedding
 from vampo.models.presets import AGMConfig, init_weights
 
@@ -87,14 +100,38 @@ class ActionTransformer(nn.Module):
         return self.action_out(self.dec_norm(h[:, 1:]))  # (B, K, action_dim)
 
 
+def build_action_net(cfg: AGMConfig) -> nn.Module:
+    """The raw network F_θ of `cfg.arch`: the project's `ActionTransformer` or VPP's `DiffusionTransformer`."""
+    if cfg.arch == "vpp":
+        from vampo.models.vpp.transformer import VPPDiffusionTransformer
+
+        if cfg.proprio_dim:
+            raise ValueError(f"agm.proprio_dim must be 0 for arch 'vpp' (VPP's head reads no proprioception), "
+                             f"got {cfg.proprio_dim}")  # fmt: skip
+        return VPPDiffusionTransformer(cfg)
+    if cfg.arch != "vampo":
+        raise ValueError(f"agm.arch must be 'vampo' or 'vpp', got {cfg.arch!r}")
+    if cfg.attn_dropout or cfg.resid_dropout or cfg.mlp_dropout:
+        raise ValueError("agm.attn_dropout / resid_dropout / mlp_dropout are VPP's (arch 'vpp'); arch 'vampo' uses "
+                         "agm.dropout")  # fmt: skip
+    return ActionTransformer(cfg)
+
+
 class ActionGenerationModel(EDMDenoiser):
     """`agm(a, sigma, cond) -> denoised` actions (B, K, action_dim), an EDM denoiser with σ_data 0.5."""
 
     def __init__(self, cfg: AGMConfig):
         super().__init__(
-            ActionTransformer(cfg), Preconditioning("edm", sigma_data=cfg.sigma_data, p_mean=-1.2, p_std=1.2)
+            build_action_net(cfg), Preconditioning("edm", sigma_data=cfg.sigma_data, p_mean=-1.2, p_std=1.2)
         )
         self.cfg = cfg
+
+    def denoise(self, tokens: Tensor, actions: Tensor, goal: Tensor, sigma: Tensor | float) -> Tensor:
+        """D(a; σ, c) for Video Former tokens (B, N, D) and goal (B, D_goal) or (B, 1, D_goal): VPP's
+        `GCDenoiser.forward({"state_images": tokens, "modality": "lang"}, actions, goal, sigma)` for arch 'vpp'."""
+        if goal.ndim == 3 and goal.shape[1] == 1:
+            goal = goal[:, 0]
+        return self(actions, sigma, {"tokens": tokens, "goal": goal})
 
     @torch.no_grad()
     def set_proprio_stats(self, robot_obs: Tensor, min_std: float = 1e-2) -> None:
@@ -106,17 +143,36 @@ class ActionGenerationModel(EDMDenoiser):
         self.net.proprio_std.copy_(x.std(0, unbiased=False).clamp_min(min_std))
 
     def sigmas(self, device: torch.device | str | None = None) -> Tensor:
-        """Karras schedule of `num_steps` σ in [σ_min, σ_max] then 0 (11 entries for the paper's 10 steps)."""
-        return karras_sigmas(self.cfg.num_steps, self.cfg.sigma_min, self.cfg.sigma_max, device=device)
+        """`cfg.schedule` of `num_steps` σ in [σ_min, σ_max] then 0 (11 entries for the paper's 10 steps)."""
+        c = self.cfg
+        if c.schedule == "exponential":
+            return exponential_sigmas(c.num_steps, c.sigma_min, c.sigma_max, device=device)
+        if c.schedule != "karras":
+            raise ValueError(f"agm.schedule must be 'karras' or 'exponential', got {c.schedule!r}")
+        return karras_sigmas(c.num_steps, c.sigma_min, c.sigma_max, device=device)
+
+    def training_sigmas(self, n: int, generator: torch.Generator | None, device: torch.device | str) -> Tensor:
+        """(n,) training σ: ln σ ~ N(−1.2, 1.2²) (EDM) or VPP's log-logistic(ln σ_data, 0.5) on [σ_min, σ_max]."""
+        c = self.cfg
+        if c.sigma_density == "loglogistic":
+            return sample_log_logistic_sigmas(
+                n, math.log(c.sigma_data), 0.5, c.sigma_min, c.sigma_max, generator=generator, device=device
+            )
+        if c.sigma_density != "lognormal":
+            raise ValueError(f"agm.sigma_density must be 'lognormal' or 'loglogistic', got {c.sigma_density!r}")
+        return sample_training_sigmas(n, self.pre, generator, device=device)
 
     def loss(self, actions: Tensor, cond: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
-        """L_action = E λ(σ)·||D(a + σε, σ, c) − a||², ln σ ~ N(−1.2, 1.2²) (EDM)."""
-        return denoising_loss(self, actions, cond, self.pre, generator)
+        """L_action = E λ(σ)·||D(a + σε, σ, c) − a||² (EDM weighting = VPP's MSE on the F target), σ per
+        `cfg.sigma_density`."""
+        sigma = self.training_sigmas(actions.shape[0], generator, actions.device)
+        return denoising_loss(self, actions, cond, self.pre, generator, sigma=sigma)
 
     def sample(
         self, cond: dict[str, Tensor], generator: torch.Generator | None = None, differentiable: bool = False
     ) -> Tensor:
-        """(B, K, action_dim) actions in [−1, 1] by `num_steps` deterministic Euler (DDIM) steps.
+        """(B, K, action_dim) actions by `num_steps` deterministic Euler (DDIM) steps, clipped to [−1, 1] except for
+        `arch: vpp` (VPP's sampler returns them unclipped, and CALVIN's robot scales them unclipped).
 
         `differentiable=True` keeps the graph (for ∂a/∂v in the effective-rank analysis); else no grad.
         """
@@ -129,4 +185,5 @@ class ActionGenerationModel(EDMDenoiser):
         sigmas = self.sigmas(device)
         a = sigmas[0] * torch.randn((b, self.cfg.chunk, self.cfg.action_dim), generator=generator, device=device)
         ctx = {"context": self.net.encode(cond)}  # the encoder runs once, not once per step
-        return euler_sample(self, a, sigmas, ctx).clamp(-1, 1)
+        out = euler_sample(self, a, sigmas, ctx)
+        return out if self.cfg.arch == "vpp" else out.clamp(-1, 1)

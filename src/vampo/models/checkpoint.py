@@ -65,7 +65,29 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
 
 
 def read_state_dict(folder: Path, weights_name: str = DIFFUSERS_WEIGHTS) -> dict[str, torch.Tensor]:
-    """All tensors of a (possibly sharded) safetensors checkpoint in `folder`."""
+    """All tensors of a (possibly sharded) safetensors checkpoint in `folder`.
+
+    For diffusers' default name the released alternatives are tried in turn, as `from_pretrained` does:
+    `….safetensors`, `….fp16.safetensors` (sharded or not), then the pickled `….bin` / `….fp16.bin`, read with
+    `torch.load(weights_only=True)` (tensors only: nothing in the file can run code).
+    """
+    names = [weights_name]
+    if weights_name == DIFFUSERS_WEIGHTS:
+        names.append(DIFFUSERS_WEIGHTS.replace(".safetensors", ".fp16.safetensors"))
+    for name in names:
+        state = _read_safetensors(folder, name)
+        if state is not None:
+            return state
+    if weights_name == DIFFUSERS_WEIGHTS:
+        for name in ("diffusion_pytorch_model.bin", "diffusion_pytorch_model.fp16.bin"):
+            if (folder / name).is_file():
+                return _read_bin(folder / name)
+    single, index = folder / weights_name, folder / (weights_name + ".index.json")
+    also = f" (nor {', '.join(names[1:])}, nor a .bin)" if len(names) > 1 else ""
+    raise FileNotFoundError(f"missing checkpoint weights: {single} (nor a sharded {index.name}){also}")
+
+
+def _read_safetensors(folder: Path, weights_name: str) -> dict[str, torch.Tensor] | None:
     single = folder / weights_name
     index = folder / (weights_name + ".index.json")
     if single.is_file():
@@ -90,7 +112,17 @@ def read_state_dict(folder: Path, weights_name: str = DIFFUSERS_WEIGHTS) -> dict
             except Exception as e:  # safetensors raises its own error types for torn/invalid files
                 raise ValueError(f"{shard_path}: not a readable safetensors file: {e}") from e
         return state
-    raise FileNotFoundError(f"missing checkpoint weights: {single} (nor a sharded {index.name})")
+    return None
+
+
+def _read_bin(path: Path) -> dict[str, torch.Tensor]:
+    try:
+        state = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as e:  # a torn zip, or a pickle that holds more than tensors
+        raise ValueError(f"{path}: not a readable tensor checkpoint ({type(e).__name__}: {str(e)[:200]})") from e
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"{path}: expected a mapping of parameter names to tensors")
+    return state
 
 
 def check_state_dict(module: nn.Module, state: dict[str, torch.Tensor], source: str) -> None:

@@ -6,14 +6,18 @@ the UNet's own forward runs unchanged. The feature of one call is
 
     up_blocks[i] outputs, resized to the largest of them and concatenated over channels → (B, F, C_feat, h_f, w_f)
 
-VPP (svd preset, 256² frames, 32² latents): up_blocks[0] 1280 × 8² (upsampled ×2) ‖ up_blocks[1] 1280 × 16²
-→ (B, 16, 2560, 16, 16). Tiny preset (64² frames, 16² latents): 64 × 8² ↑ ‖ 32 × 16² → (B, 8, 96, 16, 16).
+VPP (svd preset, 256² frames, 32² latents): up_blocks[0] 1280 × 8² (upsampled ×2, nearest) ‖ up_blocks[1]
+1280 × 16² → (B, 16, 2560, 16, 16). Tiny preset (64² frames, 16² latents): 64 × 8² ↑ ‖ 32 × 16² → (B, 8, 96, 16, 16).
+
+With `early_exit=True` (feature extraction only, as VPP's `step_unet` does) the UNet stops right after the last
+captured up-block: the rest of the up path and the output convolutions never run, and the call returns nothing.
 For the Video Former the maps become tokens (B, F, h_f·w_f, C_feat); two cameras go through the VPM as one
 batch and are concatenated along tokens → (B, F, 2·h_f·w_f, C_feat) (VPP's `extract_predictive_feature`).
 """
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -23,15 +27,23 @@ from torch import Tensor
 from vampo.models.vpm import VideoPredictionModel
 
 
+class _Captured(Exception):  # noqa: N818 — control flow, not an error: the features are in, stop the UNet
+    pass
+
+
 class capture_features:  # noqa: N801 — used as a context manager, like torch.no_grad
     """Record the chosen up-block outputs of the UNet calls made inside the `with` block.
 
     `features` is the feature of the first call (B, F, C_feat, h, w); `all_features` lists every call's
-    when `first_only=False`. Captured tensors are detached unless `detach=False`.
+    when `first_only=False`. Captured tensors are detached unless `detach=False`. `early_exit` stops the first
+    UNet call after its last captured block and leaves the `with` block there (statements after it are skipped).
     """
 
-    def __init__(self, vpm: VideoPredictionModel, first_only: bool = True, detach: bool = True):
+    def __init__(
+        self, vpm: VideoPredictionModel, first_only: bool = True, detach: bool = True, early_exit: bool = False
+    ):
         self.vpm = vpm
+        self.early_exit = early_exit
         self.blocks = tuple(vpm.cfg.cond.feature_blocks)
         self.mode = vpm.cfg.cond.feature_resize
         self.first_only = first_only
@@ -63,12 +75,17 @@ class capture_features:  # noqa: N801 — used as a context manager, like torch.
         def hook(module, args, output) -> None:
             if self._current is not None:
                 self._current[i] = output.detach() if self.detach else output  # (B·F, C_i, h_i, w_i)
+                if self.early_exit and i == max(self.blocks):
+                    self._finish()
+                    raise _Captured
 
         return hook
 
     def _post(self, module, args, kwargs, output) -> None:
-        if self._current is None:
-            return
+        if self._current is not None:
+            self._finish()
+
+    def _finish(self) -> None:
         maps = [self._current[i] for i in self.blocks]
         size = max((m.shape[-2:] for m in maps), key=lambda s: s[0] * s[1])
         maps = [
@@ -87,10 +104,11 @@ class capture_features:  # noqa: N801 — used as a context manager, like torch.
             self._handles.append(unet.up_blocks[i].register_forward_hook(self._block_hook(i)))
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, exc_type, exc, tb) -> bool:
         for h in self._handles:
             h.remove()
         self._handles.clear()
+        return exc_type is _Captured  # the early exit ends the `with` block, not the program
 
 
 def feature_tokens(features: Tensor) -> Tensor:
@@ -115,8 +133,13 @@ class FirstStep:
     """Result of one first-step VPM call."""
 
     features: Tensor  # (B, F, C_feat, h_f, w_f) up-block features
-    denoised: Tensor  # (B, F, C, h, w) D(x_T; σ_0, c) — the one-step prediction
+    denoised: Tensor | None  # (B, F, C, h, w) D(x_T; σ_0, c), the one-step prediction; None after an early exit
     x: Tensor  # (B, F, C, h, w) the x_T it was computed from
+
+
+def _autocast(device: torch.device):
+    """fp16 autocast on CUDA (VPP extracts features in fp16); a no-op elsewhere."""
+    return torch.autocast("cuda", dtype=torch.float16) if device.type == "cuda" else contextlib.nullcontext()
 
 
 def first_step(
@@ -125,15 +148,19 @@ def first_step(
     generator: torch.Generator | None = None,
     x: Tensor | None = None,
     num_frames: int | None = None,
+    features_only: bool = False,
 ) -> FirstStep:
-    """ONE UNet forward at the first σ of the sampling schedule from x_T = σ_0·ε (no CFG): VPP's features."""
+    """ONE UNet forward at the first σ of the sampling schedule from x_T = σ_0·ε (no CFG): VPP's features.
+
+    `features_only` stops the UNet after the last captured up-block (VPP's extractor; `denoised` is then None)."""
     b = cond["first_latent"].shape[0]
     if x is None:
         x = vpm.initial_noise(b, generator, num_frames)
     sigma0 = vpm.sigmas(x.device)[0]
-    with capture_features(vpm) as cap:
+    denoised = None
+    with _autocast(x.device), capture_features(vpm, early_exit=features_only) as cap:
         denoised = vpm(x, sigma0, cond)
-    return FirstStep(features=cap.features, denoised=denoised, x=x)
+    return FirstStep(features=cap.features.float(), denoised=denoised, x=x)
 
 
 def camera_tokens(
@@ -153,6 +180,6 @@ def camera_tokens(
     n = len(first_latents)
     b = first_latents[0].shape[0]
     cond = vpm.make_cond(torch.cat(first_latents, dim=0), text.repeat(n, 1, 1))  # camera-major (n·B, …)
-    out = first_step(vpm, cond, generator, num_frames=num_frames)
+    out = first_step(vpm, cond, generator, num_frames=num_frames, features_only=True)
     tokens = feature_tokens(pool_features(out.features, pool))  # (n·B, F, h·w / pool², C)
     return torch.cat(tokens.split(b, dim=0), dim=2)  # (B, F, n·h·w, C)

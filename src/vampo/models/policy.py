@@ -6,8 +6,9 @@
     z_0, tokens ──VPM, ONE forward at σ_0 from x_T──► up-block features (B, F, n_cams·h·w, C_feat)
                ──Video Former──► (B, F·L, D) ──AGM (10 Euler steps)──► actions (B, K, 7)
 
-Checkpoint folder: `vpm/` (VPM layout), `video_former/`, `agm/` (config.json + model.safetensors) and
-`vampo_policy.json` (the `PolicyConfig`).
+Checkpoint folder: `vpm/` (VPM layout, with `text_encoder/` + `tokenizer/` for CLIP), `video_former/`, `agm/`
+(config.json + model.safetensors), `goal_encoder/` when the goal is OpenAI CLIP's (VPP) and `vampo_policy.json`
+(the `PolicyConfig`).
 """
 
 from __future__ import annotations
@@ -39,12 +40,52 @@ from vampo.models.presets import (
     VideoFormerConfig,
     config_from_json,
 )
-from vampo.models.text import TextEncoder, build_text_encoder
+from vampo.models.text import TextEncoder, instruction_input
 from vampo.models.vae import encode, frames_to_tensor
-from vampo.models.video_former import VideoFormer
+from vampo.models.video_former import build_video_former
 from vampo.models.vpm import VideoPredictionModel
 
 VAMPO_POLICY_JSON = "vampo_policy.json"
+GOAL_ENCODER = "goal_encoder"
+_GOAL_KEYS = ("vocab_size", "context_length", "width", "heads", "layers", "embed_dim")
+
+
+def _goal_config(raw: dict[str, Any], source: Path) -> dict[str, int]:
+    """The widths of a stored OpenAI CLIP text tower, every key present and a positive int."""
+    bad = [k for k in _GOAL_KEYS if not isinstance(raw.get(k), int) or isinstance(raw.get(k), bool) or raw[k] < 1]
+    extra = sorted(set(raw) - set(_GOAL_KEYS))
+    if bad or extra:
+        raise ValueError(f"{source}: keys {list(_GOAL_KEYS)} must be positive integers (bad: {bad}; unknown: {extra})")
+    return {k: raw[k] for k in _GOAL_KEYS}
+
+
+def load_goal_encoder(policy_dir: Path) -> nn.Module:
+    """VPP's OpenAI CLIP text tower from `policy_dir/goal_encoder/` (config.json + model.safetensors), checked."""
+    from vampo.models.vpp.clip_text import OpenAICLIPText
+
+    folder = Path(policy_dir) / GOAL_ENCODER
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{policy_dir}: no {GOAL_ENCODER}/ folder (VPP's OpenAI CLIP text tower)")
+    goal_encoder = OpenAICLIPText.from_config(_goal_config(read_json(folder / CONFIG), folder / CONFIG))
+    return load_checked(goal_encoder, read_state_dict(folder, MODULE_WEIGHTS), str(folder)).eval()
+
+
+def goal_width(cfg: PolicyConfig, text_encoder: TextEncoder, goal_encoder: nn.Module | None) -> int:
+    """Width of the AGM's goal vector under `cfg.goal`; raises when the encoder it needs is absent."""
+    if cfg.goal == "openai_clip":
+        if goal_encoder is None:
+            raise ValueError("policy.goal 'openai_clip' needs VPP's OpenAI CLIP text tower (goal_encoder/); convert a "
+                             "VPP checkpoint with `vampo convert vpp`")  # fmt: skip
+        if text_encoder.kind != "clip":
+            raise ValueError("policy.goal 'openai_clip' needs a CLIP-conditioned VPM (its tokenizer and instructions)")
+        return int(goal_encoder.config()["embed_dim"])
+    if cfg.goal != "text":
+        raise ValueError(f"policy.goal must be 'text' or 'openai_clip', got {cfg.goal!r}")
+    if goal_encoder is not None:
+        raise ValueError("a goal encoder was given but policy.goal is 'text'")
+    if text_encoder.kind == "clip":
+        return int(text_encoder.model.config.projection_dim)
+    return text_encoder.dim
 
 
 def check_policy_config(cfg: PolicyConfig, vpm: VideoPredictionModel, goal_dim: int | None = None) -> None:
@@ -73,17 +114,30 @@ def check_policy_config(cfg: PolicyConfig, vpm: VideoPredictionModel, goal_dim: 
 
 
 class VideoActionPolicy(nn.Module):
-    """VPM (frozen here) + Video Former + AGM; `predict_actions` is the batched closed-loop entry point."""
+    """VPM (frozen here) + Video Former + AGM; `predict_actions` is the batched closed-loop entry point.
 
-    def __init__(self, vpm: VideoPredictionModel, cfg: PolicyConfig, text_encoder: TextEncoder | None = None):
+    `goal_encoder` (cfg.goal "openai_clip") is VPP's OpenAI CLIP text tower; it tokenises with the VPM's CLIP
+    tokenizer (the same BPE vocabulary).
+    """
+
+    def __init__(
+        self,
+        vpm: VideoPredictionModel,
+        cfg: PolicyConfig,
+        text_encoder: TextEncoder | None = None,
+        goal_encoder: nn.Module | None = None,
+    ):
         super().__init__()
-        c = vpm.cfg.cond
-        self.text_encoder = text_encoder or build_text_encoder(c.text_encoder, c.text_dim, c.text_tokens)
-        goal_dim = self.text_encoder.dim if c.text_encoder == "minilm" else None
+        self.text_encoder = text_encoder or vpm.text_encoder_or()
+        goal_dim = goal_width(cfg, self.text_encoder, goal_encoder)
         check_policy_config(cfg, vpm, goal_dim)
         self.vpm = vpm
         self.cfg = cfg
-        self.video_former = VideoFormer(cfg.video_former)
+        self.goal_encoder = goal_encoder
+        if goal_encoder is not None and goal_encoder.tokenizer is None:
+            goal_encoder.tokenizer = self.text_encoder.tokenizer
+        self._goals: dict[str, Tensor] = {}  # goal vector per instruction (they repeat)
+        self.video_former = build_video_former(cfg.video_former)
         self.agm = ActionGenerationModel(cfg.agm)
 
     def trainable_parameters(self) -> list[nn.Parameter]:
@@ -98,7 +152,21 @@ class VideoActionPolicy(nn.Module):
             lang = torch.from_numpy(lang)
         tokens, goal = self.text_encoder(lang)
         device = self._device()
+        if self.goal_encoder is not None:  # VPP: OpenAI CLIP's encode_text of the instruction
+            new = sorted({t for t in lang if t not in self._goals})
+            if new:
+                with torch.no_grad():
+                    self._goals.update(zip(new, self.goal_encoder(new).float(), strict=True))
+            goal = torch.stack([self._goals[t] for t in lang])
         return tokens.to(device), goal.to(device)
+
+    def text_of(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
+        """`text` of a data batch: its instruction strings `lang` (CLIP) or embeddings `lang_emb` (MiniLM)."""
+        return self.text(instruction_input(self.text_encoder, batch))
+
+    def _apply(self, fn, recurse: bool = True):  # .to(device): cached goal vectors are stale afterwards
+        self._goals = {}
+        return super()._apply(fn, recurse)
 
     def _device(self) -> torch.device:
         return next(self.agm.parameters()).device
@@ -108,7 +176,7 @@ class VideoActionPolicy(nn.Module):
         """Scaled first-frame latents, one (B, C, h, w) per camera in `cfg.cameras`, from uint8 (B, H, W, 3)."""
         if self.vpm.vae is None:
             raise ValueError("the policy's VPM has no VAE; load it with with_vae=True to act from pixels")
-        size = self.vpm.cfg.vae.sample_size
+        size = self.vpm.cfg.cond.image_size  # VPP: 256² for both cameras (never the VAE's sample_size)
         out = []
         for cam in self.cfg.cameras:
             if cam not in obs_batch:
@@ -190,6 +258,8 @@ class VideoActionPolicy(nn.Module):
             self.vpm.save_pretrained(path / "vpm")
         save_module(path / "video_former", self.video_former, config_to_dict(self.cfg.video_former))
         save_module(path / "agm", self.agm, config_to_dict(self.cfg.agm))
+        if self.goal_encoder is not None:
+            save_module(path / GOAL_ENCODER, self.goal_encoder, self.goal_encoder.config())
         write_json(path / VAMPO_POLICY_JSON, {"format": META_FORMAT, "policy": config_to_dict(self.cfg)})
 
     @classmethod
@@ -220,9 +290,11 @@ class VideoActionPolicy(nn.Module):
                 raise ValueError(f"{path / sub / CONFIG}: does not match {VAMPO_POLICY_JSON} ({'; '.join(diff)})")
         if vpm is None:
             vpm = VideoPredictionModel.from_pretrained(path / "vpm")
-        c = vpm.cfg.cond
-        text = build_text_encoder(c.text_encoder, c.text_dim, c.text_tokens, clip_path)
-        policy = cls(vpm, cfg, text)
+        text = vpm.text_encoder_or(clip_path)
+        goal_encoder = None
+        if cfg.goal == "openai_clip":
+            goal_encoder = load_goal_encoder(path)
+        policy = cls(vpm, cfg, text, goal_encoder)
         for sub, module in (("video_former", policy.video_former), ("agm", policy.agm)):
             load_checked(module, read_state_dict(path / sub, MODULE_WEIGHTS), str(path / sub))
         return policy.eval()

@@ -31,7 +31,8 @@ class VAEConfig:
     latent_channels: int = 4
     # GroupNorm groups ("kl" only; the temporal decoder fixes 32); must divide every block width.
     norm_num_groups: int = 16
-    # Frame side in pixels the VAE is used at (frames are resized to it before encoding).
+    # diffusers' `sample_size`, recorded in the VAE's config.json only: frames are resized to the VPM's
+    # `cond.image_size`, never to this (SVD's release says 768; VPP encodes 256² frames).
     sample_size: int = 64
     # Latents are stored × this (SD/SVD 0.18215); the tiny VAE sets it to 1/std of its latents after training.
     scaling_factor: float = 1.0
@@ -41,10 +42,6 @@ class VAEConfig:
         """Pixel → latent side ratio."""
         return 2 ** (len(self.block_out_channels) - 1)
 
-    @property
-    def latent_size(self) -> int:
-        return self.sample_size // self.downsample
-
 
 # ---------------------------------------------------------------------------------------------- UNet
 
@@ -53,7 +50,8 @@ class VAEConfig:
 class UNetConfig:
     """Arguments of diffusers `UNetSpatioTemporalConditionModel` (field names are diffusers' own)."""
 
-    # Latent side h = w the UNet is used at (32 for VPP's 256² frames).
+    # diffusers' `sample_size`, recorded in the UNet's config.json only (SVD's release: 96). vampo never reads
+    # it: the latent side is `cond.image_size` / the VAE's downsampling (32 for VPP's 256² frames).
     sample_size: int = 16
     # Noisy latent ‖ first-frame latent (SVD image-to-video conditioning) = 2 × latent channels.
     in_channels: int = 8
@@ -85,7 +83,7 @@ class UNetConfig:
     transformer_layers_per_block: int = 1
     # Heads per level (head width = channels / heads).
     num_attention_heads: tuple[int, ...] = (1, 1, 2)
-    # Default clip length; the forward pass reads F from the input, so this only documents the training length.
+    # diffusers' `num_frames`, recorded only (SVD: 14, SVD-XT: 25); the clip length is `cond.num_frames`.
     num_frames: int = 8
 
     def diffusers_kwargs(self) -> dict[str, Any]:
@@ -107,8 +105,14 @@ class ConditioningConfig:
     text_tokens: int = 1
     # Tokens are concatenated this many times along width before cross-attention (VPP: CLIP 512 → 1024).
     text_repeat: int = 1
+    # Frame side in pixels the VAE encodes, for every camera (VPP: 256, its `diffusion_extract.py` derives it as
+    # 96 · 8 // 3); the latent side is this / the VAE's downsampling. Not the VAE's or UNet's `sample_size`.
+    image_size: int = 64
+    # Frames F of every generated clip: SFT targets, GRPO rollouts and first-step features (VPP: 16).
+    num_frames: int = 8
     # SVD micro-conditioning ids, fixed (the reference code used different values in SFT/rollout/features).
-    # fps_id is the value fed as the first id: SVD's pipeline feeds fps − 1, i.e. 6 for 7 fps clips.
+    # fps_id is the value fed as the first id: SVD's pipeline feeds fps − 1, i.e. 6 for 7 fps clips; VPP's
+    # feature extractor feeds [4, 127, 0], which is what its action head was trained on.
     fps_id: int = 6
     motion_bucket_id: int = 127
     noise_aug_strength: float = 0.02
@@ -130,7 +134,8 @@ class ConditioningConfig:
     p_std: float = 1.6
     # Up-blocks whose outputs form the first-step feature (VPP: 0 and 1), resized to the largest and concatenated.
     feature_blocks: tuple[int, ...] = (0, 1)
-    # Interpolation used to bring up_blocks[0]'s map to the feature resolution (VPP: ×2 upsampling).
+    # Interpolation used to bring up_blocks[0]'s map to the feature resolution (VPP: ×2 nearest, F.interpolate's
+    # default; the tiny preset was trained with bilinear).
     feature_resize: Literal["bilinear", "nearest"] = "bilinear"
 
 
@@ -149,13 +154,18 @@ class VPMConfig:
         return sum(rev[i] for i in self.cond.feature_blocks)
 
     @property
+    def latent_size(self) -> int:
+        """Latent side h = w: `cond.image_size` over the VAE's downsampling (VPP: 256 / 8 = 32)."""
+        return self.cond.image_size // self.vae.downsample
+
+    @property
     def feature_size(self) -> int:
         """Side of the feature map: the resolution of the deepest-numbered chosen up-block's output."""
         levels = len(self.unet.block_out_channels)
         i = max(self.cond.feature_blocks)
         # up_blocks[i] ends with an upsampler unless it is the last block.
         down = 2 ** (levels - 1 - i - (1 if i < levels - 1 else 0))
-        return self.unet.sample_size // down
+        return self.latent_size // down
 
 
 # -------------------------------------------------------------------------------------- Video Former
@@ -165,6 +175,9 @@ class VPMConfig:
 class VideoFormerConfig:
     """Perceiver resampler with temporal attention: (B, F, N, C_in) features → (B, F·L, D) tokens."""
 
+    # "vampo": the project's resampler (pre-norm temporal attention, optional token positions); "vpp": the
+    # function and parameter names of VPP's `Video_Former_3D`, so that VPP's trained weights load unchanged.
+    arch: Literal["vampo", "vpp"] = "vampo"
     # Channels of a feature token (VPP's code: 2560 = two up-blocks; the paper's table lists 1280).
     input_dim: int = 96
     # Hidden width of the input MLP (VPP: 2560 → 768 → 384).
@@ -196,6 +209,10 @@ class VideoFormerConfig:
 class AGMConfig:
     """MDT-style diffusion-transformer action head with EDM preconditioning (σ_data 0.5)."""
 
+    # "vampo": the project's head (pre-norm blocks, Fourier σ token); "vpp": the function and parameter names of
+    # VPP's `DiffusionTransformer` inside its `GCDenoiser` (adaLN decoder, causal cross-attention), so that VPP's
+    # trained weights load unchanged.
+    arch: Literal["vampo", "vpp"] = "vampo"
     # Width of every token (paper: 384).
     dim: int = 64
     # Attention heads (paper: 8).
@@ -217,14 +234,24 @@ class AGMConfig:
     action_dim: int = 7
     # FFN expansion.
     ff_mult: int = 4
-    # Deterministic sampling steps (paper: 10) over a Karras schedule σ ∈ [σ_min, σ_max] (VPP: 0.001, 80).
+    # Deterministic sampling steps (paper: 10) over σ ∈ [σ_min, σ_max] (VPP: 0.001, 80).
     num_steps: int = 10
     sigma_min: float = 0.001
     sigma_max: float = 80.0
+    # Sampling schedule: "karras" (EDM, ρ = 7) or "exponential" (log-linear in σ; VPP's).
+    schedule: Literal["karras", "exponential"] = "karras"
+    # Training σ: "lognormal" ln σ ~ N(−1.2, 1.2²) (EDM) or "loglogistic" with loc ln σ_data, scale 0.5,
+    # truncated to [σ_min, σ_max] (VPP's).
+    sigma_density: Literal["lognormal", "loglogistic"] = "lognormal"
     # EDM data std of the actions (in [-1, 1]).
     sigma_data: float = 0.5
-    # Dropout inside attention/FFN.
+    # Dropout inside attention/FFN ("vampo" arch).
     dropout: float = 0.0
+    # VPP's three dropout rates ("vpp" arch only; VPP trains with 0.3 / 0.1 / 0.05): on the attention
+    # probabilities, on each residual branch, and inside the MLP.
+    attn_dropout: float = 0.0
+    resid_dropout: float = 0.0
+    mlp_dropout: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -235,6 +262,10 @@ class PolicyConfig:
     agm: AGMConfig = field(default_factory=AGMConfig)
     # Camera views passed through the VPM (batched) and concatenated along tokens (VPP: static + gripper).
     cameras: tuple[str, ...] = ("rgb_static", "rgb_gripper")
+    # Where the AGM's goal vector comes from: "text" = the VPM's text encoder (MiniLM `lang_emb`, or the CLIP text
+    # model's projected embedding); "openai_clip" = OpenAI CLIP's `encode_text` from `goal_encoder/` (VPP's
+    # `language_goal`, ViT-B/32 text tower, fp16-rounded weights, context 77).
+    goal: Literal["text", "openai_clip"] = "text"
     # Gripper action dimension is snapped to ±1 when executing (CALVIN's binary gripper).
     binarize_gripper: bool = True
     # Average-pool each camera's first-step feature map over feature_pool × feature_pool cells before it becomes
@@ -250,7 +281,7 @@ TINY_VPM = VPMConfig(cond=ConditioningConfig(residual=True, sigma_data=0.1, p_me
 
 SVD_VPM = VPMConfig(
     unet=UNetConfig(
-        sample_size=32,
+        sample_size=96,
         in_channels=8,
         out_channels=4,
         down_block_types=(
@@ -272,7 +303,7 @@ SVD_VPM = VPMConfig(
         cross_attention_dim=1024,
         transformer_layers_per_block=1,
         num_attention_heads=(5, 10, 20, 20),
-        num_frames=16,
+        num_frames=25,
     ),
     vae=VAEConfig(
         kind="temporal",
@@ -280,7 +311,7 @@ SVD_VPM = VPMConfig(
         layers_per_block=2,
         latent_channels=4,
         norm_num_groups=32,
-        sample_size=256,
+        sample_size=768,
         scaling_factor=0.18215,
     ),
     cond=ConditioningConfig(
@@ -288,13 +319,19 @@ SVD_VPM = VPMConfig(
         text_dim=512,
         text_tokens=20,
         text_repeat=2,
+        image_size=256,
+        num_frames=16,
+        fps_id=4,
+        motion_bucket_id=127,
+        noise_aug_strength=0.0,
         first_latent_scale=1 / 0.18215,
+        feature_resize="nearest",
     ),
 )
 
 TINY_POLICY = PolicyConfig(
-    video_former=VideoFormerConfig(input_dim=TINY_VPM.feature_dim, num_frames=TINY_VPM.unet.num_frames),
-    agm=AGMConfig(num_obs_tokens=TINY_VPM.unet.num_frames * VideoFormerConfig().num_latents, proprio_dim=15),
+    video_former=VideoFormerConfig(input_dim=TINY_VPM.feature_dim, num_frames=TINY_VPM.cond.num_frames),
+    agm=AGMConfig(num_obs_tokens=TINY_VPM.cond.num_frames * VideoFormerConfig().num_latents, proprio_dim=15),
 )
 
 # TINY_POLICY reading 4 × 4-pooled maps: two cameras × 16 = 32 feature tokens per frame, placed by a learned
@@ -306,9 +343,12 @@ TINY_POOLED_POLICY = dataclasses.replace(
     feature_pool=4,
 )
 
+# VPP's heads, function and parameter names (its policy_conf/VPP_Calvinabc_train.yaml): the preset a converted VPP
+# checkpoint loads into (`vampo convert vpp`), and what `train-agm --preset vpp` trains from scratch.
 VPP_POLICY = PolicyConfig(
     video_former=VideoFormerConfig(
-        input_dim=SVD_VPM.feature_dim,  # 2560 (VPP's code); set 1280 for a single up-block as the paper lists
+        arch="vpp",
+        input_dim=SVD_VPM.feature_dim,  # 2560 (VPP's code); the paper's table lists one up-block's 1280
         mlp_hidden_dim=768,
         dim=384,
         num_latents=14,
@@ -318,6 +358,7 @@ VPP_POLICY = PolicyConfig(
         depth=6,
     ),
     agm=AGMConfig(
+        arch="vpp",
         dim=384,
         heads=8,
         encoder_layers=4,
@@ -327,7 +368,15 @@ VPP_POLICY = PolicyConfig(
         chunk=10,
         action_dim=7,
         num_steps=10,
+        sigma_min=0.001,
+        sigma_max=80.0,
+        schedule="exponential",
+        sigma_density="loglogistic",
+        attn_dropout=0.3,
+        resid_dropout=0.1,
+        mlp_dropout=0.05,
     ),
+    goal="openai_clip",
 )
 
 VPM_PRESETS: dict[str, VPMConfig] = {"tiny": TINY_VPM, "svd": SVD_VPM}
@@ -353,11 +402,16 @@ def policy_preset(name: str) -> PolicyConfig:
 
 # Keys a stored config may lack because checkpoints written before the key existed do not have it; they then
 # mean the behaviour of that time (the field's default). Only keys where a wrong fill-in cannot go unnoticed
-# qualify: both change the module's weights (a position embedding, a proprioception projection), so a checkpoint
-# that needed another value fails the state-dict check. Every other key is required.
+# qualify: `num_tokens`, `proprio_dim`, `arch` and `goal` change the module's weights (a position embedding, a
+# proprioception projection, VPP's layout, a goal encoder), so a checkpoint that needed another value fails the
+# state-dict check; the schedule, density and VPP-dropout keys arrived with the "vpp" arch, so a checkpoint
+# without them was written when their defaults were the only behaviour. Every other key is required.
 LEGACY_OPTIONAL: dict[type, frozenset[str]] = {  # `vampo.config.from_dict(..., complete=True, optional=this)`
-    VideoFormerConfig: frozenset({"num_tokens"}),
-    AGMConfig: frozenset({"proprio_dim"}),
+    VideoFormerConfig: frozenset({"num_tokens", "arch"}),
+    PolicyConfig: frozenset({"goal"}),
+    AGMConfig: frozenset(
+        {"proprio_dim", "arch", "schedule", "sigma_density", "attn_dropout", "resid_dropout", "mlp_dropout"}
+    ),
 }
 
 

@@ -8,6 +8,7 @@ unconditional prompt is all zeros (VPP / SVD fine-tuning convention for classifi
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -43,7 +44,10 @@ class SentenceEmbeddingText(nn.Module):
 
 
 class CLIPText(nn.Module):
-    """A CLIP text model loaded from a local folder: last hidden state (B, 20, 512) and projected goal (B, 512)."""
+    """A CLIP text model loaded from a local folder: last hidden state (B, 20, 512) and projected goal (B, 512).
+
+    Instructions repeat (CALVIN has ~400 distinct ones), so each string is encoded once and cached.
+    """
 
     kind = "clip"
 
@@ -52,18 +56,34 @@ class CLIPText(nn.Module):
         self.model = model.eval().requires_grad_(False)
         self.tokenizer = tokenizer
         self.max_length = max_length
+        self._cache: dict[str, tuple[Tensor, Tensor]] = {}
 
     @classmethod
     def from_pretrained(cls, path: str | Path, max_length: int = 20) -> CLIPText:
-        """`transformers` CLIP tokenizer + text model (with projection) from a local directory; never downloads."""
+        """`transformers` CLIP tokenizer + text model (with projection) from a local directory; never downloads.
+
+        Either a model folder (config.json + weights + tokenizer files, e.g. clip-vit-base-patch32) or a pipeline
+        folder with `text_encoder/` and `tokenizer/` (how diffusers and vampo's converted checkpoints lay it out).
+        """
         from transformers import CLIPTextModelWithProjection, CLIPTokenizer
 
         path = Path(path)
-        if not (path / "config.json").is_file():
-            raise FileNotFoundError(f"missing CLIP text model config: {path / 'config.json'}")
-        tokenizer = CLIPTokenizer.from_pretrained(str(path), local_files_only=True)
-        model = CLIPTextModelWithProjection.from_pretrained(str(path), local_files_only=True)
+        pipeline = (path / "text_encoder").is_dir()
+        model_dir, tok_dir = (path / "text_encoder", path / "tokenizer") if pipeline else (path, path)
+        if not (model_dir / "config.json").is_file():
+            raise FileNotFoundError(f"missing CLIP text model config: {model_dir / 'config.json'}")
+        try:
+            tokenizer = CLIPTokenizer.from_pretrained(str(tok_dir), local_files_only=True)
+            model = CLIPTextModelWithProjection.from_pretrained(str(model_dir), local_files_only=True)
+        except (OSError, ValueError) as e:  # transformers' messages name no single file; ours names the folder
+            raise ValueError(f"{path}: not a loadable CLIP text model + tokenizer ({type(e).__name__}: {e})") from e
         return cls(model, tokenizer, max_length)
+
+    def save_pretrained(self, path: str | Path) -> None:
+        """`path/text_encoder/` + `path/tokenizer/` (the pipeline layout `from_pretrained` reads)."""
+        path = Path(path)
+        self.model.save_pretrained(str(path / "text_encoder"), safe_serialization=True)
+        self.tokenizer.save_pretrained(str(path / "tokenizer"))
 
     @property
     def dim(self) -> int:
@@ -74,11 +94,21 @@ class CLIPText(nn.Module):
         if isinstance(texts, str) or not all(isinstance(t, str) for t in texts):
             raise ValueError("CLIP text conditioning needs a list of instruction strings")
         device = next(self.model.parameters()).device
-        ids = self.tokenizer(
-            list(texts), padding="max_length", max_length=self.max_length, truncation=True, return_tensors="pt"
-        ).to(device)
-        out = self.model(**ids)
-        return out.last_hidden_state.float(), out.text_embeds.float()  # (B, L, D), (B, D_proj)
+        new = sorted({t for t in texts if t not in self._cache})
+        if new:
+            ids = self.tokenizer(
+                new, padding="max_length", max_length=self.max_length, truncation=True, return_tensors="pt"
+            ).to(device)
+            out = self.model(**ids)
+            for i, t in enumerate(new):  # (L, D), (D_proj) per instruction
+                self._cache[t] = (out.last_hidden_state[i].float(), out.text_embeds[i].float())
+        tokens = torch.stack([self._cache[t][0] for t in texts]).to(device)  # (B, L, D)
+        goal = torch.stack([self._cache[t][1] for t in texts]).to(device)  # (B, D_proj)
+        return tokens, goal
+
+    def _apply(self, fn, recurse: bool = True):  # .to(device) / .half(): cached outputs are stale afterwards
+        self._cache = {}
+        return super()._apply(fn, recurse)
 
 
 TextEncoder = SentenceEmbeddingText | CLIPText
@@ -90,9 +120,31 @@ def build_text_encoder(kind: str, dim: int, tokens: int, clip_path: str | Path |
         return SentenceEmbeddingText(dim, tokens)
     if kind == "clip":
         if clip_path is None:
-            raise ValueError("text_encoder 'clip' needs the local path of a CLIP text model (clip_path)")
+            raise ValueError(
+                "text_encoder 'clip' needs the local path of a CLIP text model (clip_path=DIR, e.g. "
+                "clip-vit-base-patch32), or a VPM folder that holds text_encoder/ and tokenizer/"
+            )
         enc = CLIPText.from_pretrained(clip_path, max_length=tokens)
         if enc.dim != dim:
             raise ValueError(f"{clip_path}: CLIP hidden size {enc.dim} does not match text_dim {dim}")
         return enc
     raise ValueError(f"text_encoder must be 'minilm' or 'clip', got {kind!r}")
+
+
+def instruction_input(encoder: TextEncoder, batch: dict[str, Any]) -> Any:
+    """What `encoder` reads from a batch: the instruction strings `lang` (CLIP) or the embeddings `lang_emb`."""
+    key = "lang" if encoder.kind == "clip" else "lang_emb"
+    if key not in batch:
+        raise ValueError(f"a {encoder.kind} text encoder needs batch key {key!r}; the batch has {sorted(batch)}")
+    value = batch[key]
+    return list(value) if key == "lang" else torch.as_tensor(value).float()
+
+
+def cond_from_batch(batch: dict[str, Any], text_encoder: TextEncoder, device: torch.device | str) -> dict[str, Tensor]:
+    """VPM cond from a latent-cache batch: first_latent = frame 0 (B, C, h, w), text tokens (B, L, D).
+
+    The one conditioning path of every stage: `lang_emb` as one token (MiniLM) or the CLIP tokens of `lang`.
+    """
+    latents = torch.as_tensor(batch["latents"]).to(device)  # (B, F, C, h, w)
+    text = text_encoder(instruction_input(text_encoder, batch))[0].to(device).float()  # (B, L, D)
+    return {"first_latent": latents[:, 0].float(), "text": text}

@@ -71,3 +71,17 @@ class VideoFormer(nn.Module):
         for layer in self.layers:
             lat = layer(x, lat, b, f)
         return self.norm_out(lat).reshape(b, f * self.cfg.num_latents, self.cfg.dim)  # (B, F·L, D)
+
+
+def build_video_former(cfg: VideoFormerConfig) -> nn.Module:
+    """The Video Former of `cfg.arch`: the project's resampler, or VPP's `Video_Former_3D` (vampo.models.vpp)."""
+    if cfg.arch == "vpp":
+        from vampo.models.vpp.video_former import VPPVideoFormer
+
+        if cfg.num_tokens:
+            raise ValueError(f"video_former.num_tokens must be 0 for arch 'vpp' (VPP has no token positions), "
+                             f"got {cfg.num_tokens}")  # fmt: skip
+        return VPPVideoFormer(cfg)
+    if cfg.arch != "vampo":
+        raise ValueError(f"video_former.arch must be 'vampo' or 'vpp', got {cfg.arch!r}")
+    return VideoFormer(cfg)

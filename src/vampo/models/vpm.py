@@ -11,6 +11,7 @@ folder: `unet/`, `vae/` and `vampo_vpm.json` (conditioning), which is what VPP/V
 
 from __future__ import annotations
 
+import inspect
 import logging
 from pathlib import Path
 from typing import Any
@@ -38,12 +39,28 @@ from vampo.models.presets import (
     VPMConfig,
     config_from_json,
 )
+from vampo.models.text import CLIPText, TextEncoder, build_text_encoder
 from vampo.models.vae import VAE, build_vae, load_vae, vae_config_from_json, vae_config_of
 
 log = logging.getLogger(__name__)
 
 VAMPO_VPM_JSON = "vampo_vpm.json"
 COND_KEYS = ("first_latent", "text")
+# diffusers config fields vampo records but never reads (image size and clip length live in `cond`).
+RECORDED_ONLY = frozenset({"unet.sample_size", "unet.num_frames"})
+
+
+def check_image_size(cfg: VPMConfig) -> None:
+    """Raise naming `cond.image_size` unless it gives a latent side the VAE and the UNet's levels divide."""
+    side, d = cfg.cond.image_size, cfg.vae.downsample
+    unet_div = 2 ** (len(cfg.unet.block_out_channels) - 1)
+    if side < 1 or side % d or (side // d) % unet_div:
+        raise ValueError(
+            f"cond.image_size {side} must be a multiple of the VAE's downsampling {d} × the UNet's {unet_div} "
+            f"(latent side {side / d:g}); VPP uses 256"
+        )
+    if cfg.cond.num_frames < 1:
+        raise ValueError(f"cond.num_frames must be >= 1, got {cfg.cond.num_frames}")
 
 
 def build_unet(cfg: UNetConfig) -> UNetSpatioTemporalConditionModel:
@@ -97,6 +114,32 @@ class SVDConditionedUNet(nn.Module):
         return self.unet(sample, c_noise, encoder_hidden_states=text, added_time_ids=ids, return_dict=False)[0]
 
 
+def stored_conditioning(
+    path: Path, vae_sample_size: int | None = None, unet_num_frames: int | None = None
+) -> ConditioningConfig:
+    """The conditioning a VPM folder was saved with (`vampo_vpm.json`), or VPP's for a plain SVD/VPP folder.
+
+    A `vampo_vpm.json` written before image size and clip length were conditioning keys gets the values that set
+    them then — the VAE's `sample_size` and the UNet's `num_frames` (read from their config.json unless given).
+    """
+    meta_path = path / VAMPO_VPM_JSON
+    if not meta_path.is_file():
+        log.info("%s has no %s; using VPP's conditioning", path, VAMPO_VPM_JSON)
+        return SVD_VPM.cond
+    stored = dict(read_meta_json(meta_path, "cond"))
+    if "image_size" not in stored:
+        if vae_sample_size is None:
+            size = read_json(path / "vae" / CONFIG).get("sample_size")
+            vae_sample_size = size if isinstance(size, int) else int(size[0])
+        stored["image_size"] = vae_sample_size
+    if "num_frames" not in stored:
+        if unet_num_frames is None:
+            default = inspect.signature(UNetSpatioTemporalConditionModel.__init__).parameters["num_frames"].default
+            unet_num_frames = read_json(path / "unet" / CONFIG).get("num_frames", default)
+        stored["num_frames"] = unet_num_frames
+    return config_from_json(ConditioningConfig, stored, str(meta_path), "cond.")
+
+
 def check_cond(cond: Any, x: Tensor) -> None:
     """Validate the VPM condition dict against x (B, F, C, h, w); errors name the key."""
     if x.ndim != 5:
@@ -116,16 +159,35 @@ def check_cond(cond: Any, x: Tensor) -> None:
 class VideoPredictionModel(EDMDenoiser):
     """SVD VPM as a v-prediction `EDMDenoiser`: `vpm(x, sigma, cond) -> denoised`, x (B, F, C, h, w).
 
-    `vae` (frozen, optional) travels with the checkpoint; only `unet` parameters are trained.
+    `vae` and a CLIP `text_encoder` (frozen, optional) travel with the checkpoint, as in a diffusers pipeline
+    folder; only `unet` parameters are trained.
     """
 
-    def __init__(self, unet: UNetSpatioTemporalConditionModel, cfg: VPMConfig, vae: VAE | None = None):
+    def __init__(
+        self,
+        unet: UNetSpatioTemporalConditionModel,
+        cfg: VPMConfig,
+        vae: VAE | None = None,
+        text_encoder: CLIPText | None = None,
+    ):
         c = cfg.cond
         super().__init__(SVDConditionedUNet(unet, c), Preconditioning("v", c.sigma_data, c.p_mean, c.p_std))
         if unet_config_of(unet) != cfg.unet:
             raise ValueError(f"UNet does not match cfg.unet ({'; '.join(config_diff(cfg.unet, unet_config_of(unet)))})")
+        check_image_size(cfg)
         self.cfg = cfg
         self.vae = vae.eval().requires_grad_(False) if vae is not None else None
+        if text_encoder is not None and (c.text_encoder != "clip" or text_encoder.dim != c.text_dim):
+            raise ValueError(f"a CLIP text encoder of width {text_encoder.dim} does not fit cond.text_encoder "
+                             f"{c.text_encoder!r} with text_dim {c.text_dim}")  # fmt: skip
+        self.text_encoder = text_encoder.requires_grad_(False) if text_encoder is not None else None
+
+    def text_encoder_or(self, clip_path: str | Path | None = None) -> TextEncoder:
+        """The text encoder of this VPM's conditioning: its own CLIP folder's, else one built (from `clip_path`)."""
+        c = self.cfg.cond
+        if clip_path is None and self.text_encoder is not None:
+            return self.text_encoder
+        return build_text_encoder(c.text_encoder, c.text_dim, c.text_tokens, clip_path)
 
     def forward(self, x: Tensor, sigma: Tensor | float, cond: Any = None) -> Tensor:
         """D(x; σ, c); with `cond.residual`, z_0 + D'(x − z_0) — the same EDM denoiser on the shifted clip."""
@@ -152,9 +214,9 @@ class VideoPredictionModel(EDMDenoiser):
         return karras_sigmas(c.num_steps, c.sigma_min, c.sigma_max, device=device)
 
     def latent_shape(self, num_frames: int | None = None) -> tuple[int, int, int, int]:
-        """(F, C, h, w) of one generated clip."""
-        u = self.cfg.unet
-        return (num_frames or u.num_frames, u.out_channels, u.sample_size, u.sample_size)
+        """(F, C, h, w) of one generated clip: `cond.num_frames` frames at `cond.image_size` / VAE downsampling."""
+        side = self.cfg.latent_size
+        return (num_frames or self.cfg.cond.num_frames, self.cfg.unet.out_channels, side, side)
 
     def initial_noise(
         self, batch: int, generator: torch.Generator | None = None, num_frames: int | None = None
@@ -194,6 +256,8 @@ class VideoPredictionModel(EDMDenoiser):
         self.unet.save_pretrained(str(path / "unet"), safe_serialization=True)
         if self.vae is not None:
             self.vae.save_pretrained(str(path / "vae"), safe_serialization=True)
+        if self.text_encoder is not None:
+            self.text_encoder.save_pretrained(path)  # text_encoder/ + tokenizer/
         write_json(path / VAMPO_VPM_JSON, {"format": META_FORMAT, "cond": config_to_dict(self.cfg.cond)})
 
     @classmethod
@@ -203,24 +267,22 @@ class VideoPredictionModel(EDMDenoiser):
         expected: VPMConfig | None = None,
         with_vae: bool = True,
         variant: str | None = None,
+        cond: ConditioningConfig | None = None,
     ) -> VideoPredictionModel:
-        """Load a diffusers-layout VPM folder (`unet/`, `vae/`, optional `vampo_vpm.json`), fully checked.
+        """Load a diffusers-layout VPM folder (`unet/`, `vae/`, optional `text_encoder/` + `tokenizer/` and
+        `vampo_vpm.json`), fully checked.
 
-        A plain VPP/SVD folder has no `vampo_vpm.json`; it then gets SVD's conditioning (CLIP, 20 tokens).
-        `expected` compares UNet, VAE and conditioning configs field by field; `variant` reads e.g.
-        `diffusion_pytorch_model.fp16.safetensors` (weights are cast to float32).
+        A plain VPP/SVD folder has no `vampo_vpm.json`; it then gets VPP's conditioning (CLIP, 20 tokens, 256²
+        frames, 16 frames, ids [4, 127, 0]). `expected` compares UNet, VAE and conditioning configs field by
+        field (not the UNet's and VAE's recorded `sample_size`/`num_frames`, which vampo never reads); `variant`
+        reads e.g. `diffusion_pytorch_model.fp16.safetensors` (weights are cast to float32); `cond` replaces the
+        stored conditioning (the converter sets the widths of the CLIP model it pairs with a plain VPP folder).
         """
         path = Path(path)
         if not path.is_dir():
             raise FileNotFoundError(f"VPM checkpoint folder not found: {path}")
         if not (path / "unet").is_dir():
             raise FileNotFoundError(f"{path}: no unet/ folder (a VPM checkpoint holds unet/, vae/, {VAMPO_VPM_JSON})")
-        meta_path = path / VAMPO_VPM_JSON
-        if meta_path.is_file():
-            cond = config_from_json(ConditioningConfig, read_meta_json(meta_path, "cond"), str(meta_path), "cond.")
-        else:
-            log.info("%s has no %s; using SVD/VPP conditioning defaults", path, VAMPO_VPM_JSON)
-            cond = SVD_VPM.cond
         raw = read_json(path / "unet" / CONFIG)
         if raw.get("_class_name") not in (None, "UNetSpatioTemporalConditionModel"):
             raise ValueError(f"{path / 'unet' / CONFIG}: _class_name {raw['_class_name']!r} is not an SVD UNet")
@@ -236,11 +298,17 @@ class VideoPredictionModel(EDMDenoiser):
             vae_cfg = vae_config_from_json(read_json(path / "vae" / CONFIG), str(path / "vae" / CONFIG))
         else:
             vae_cfg = expected.vae if expected is not None else SVD_VPM.vae
+        if cond is None:
+            cond = stored_conditioning(path, vae_cfg.sample_size, unet.config.num_frames)
         cfg = VPMConfig(unet=unet_config_of(unet), vae=vae_cfg, cond=cond)
         if expected is not None:
             diff = config_diff(expected.unet, cfg.unet, "unet.") + config_diff(expected.cond, cfg.cond, "cond.")
+            diff = [d for d in diff if d.split(":")[0] not in RECORDED_ONLY]
             if diff:
                 raise ValueError(f"{path}: VPM config mismatch ({'; '.join(diff)})")
+        text_encoder = None
+        if cond.text_encoder == "clip" and (path / "text_encoder").is_dir():
+            text_encoder = CLIPText.from_pretrained(path, max_length=cond.text_tokens)
         weights = (
             DIFFUSERS_WEIGHTS
             if variant is None
@@ -248,4 +316,4 @@ class VideoPredictionModel(EDMDenoiser):
         )
         state = read_state_dict(path / "unet", weights)
         load_checked(unet, state, str(path / "unet"))
-        return cls(unet.eval(), cfg, vae)
+        return cls(unet.eval(), cfg, vae, text_encoder)

@@ -1,7 +1,7 @@
 """`vampo encode`: a CALVIN-layout split → latent cache (docs/interfaces.md), once, resumable.
 
 The GRPO targets x0 and the AGM's first-frame latents are fixed by this step: every window's static (and
-gripper) frames are resized to the VAE's sample size and encoded to the posterior mode × scaling factor.
+gripper) frames are resized to the VPM's image size (VPP: 256²) and encoded to the posterior mode × scaling factor.
 """
 
 from __future__ import annotations
@@ -32,8 +32,11 @@ class EncodeConfig:
 
     # CALVIN-layout split folder (the one holding ep_start_end_ids.npy).
     data: str = ""
-    # VAE folder (diffusers layout) — or a VPM folder, whose `vae/` is used.
+    # VAE folder (diffusers layout) — or a VPM folder, whose `vae/` is used, or a policy folder (`vpm/vae/`).
     vae: str = ""
+    # Frame side the VAE encodes; 0 = the conditioning of the VPM/policy folder `vae` names (`cond.image_size`,
+    # VPP's 256 for a plain SVD/VPP pipeline folder). A bare VAE folder needs it set.
+    image_size: int = 0
     # Frames per window F (the VPM's clip length) and the stride between them.
     num_frames: int = 8
     frame_stride: int = 1
@@ -74,6 +77,23 @@ class _Subsample(Dataset):
         return self.base[i * self.every]
 
 
+def _vpm_folder(path: Path) -> Path | None:
+    """The VPM folder `path` names: itself (unet/ + vae/), a policy folder's `vpm/`, or None for a bare VAE."""
+    for folder in (path, path / "vpm"):
+        if (folder / "vae").is_dir() and ((folder / "unet").is_dir() or (folder / "vampo_vpm.json").is_file()):
+            return folder
+    return None
+
+
+def _stored_image_size(cfg: EncodeConfig, vpm_dir: Path | None) -> int:
+    if vpm_dir is None:
+        raise ValueError(f"encode config key 'image_size' is 0 and vae={cfg.vae!r} is a bare VAE folder with no VPM "
+                         "conditioning to take it from: set image_size (VPP: 256)")  # fmt: skip
+    from vampo.models.vpm import stored_conditioning
+
+    return stored_conditioning(vpm_dir).image_size
+
+
 def encode(cfg: EncodeConfig, out: str | Path, resume: bool = False, dataset: Dataset | None = None) -> Path:
     """Write the latent cache of `cfg.data` to `out`; returns the folder."""
     from vampo.data.latents import encode_windows
@@ -85,10 +105,16 @@ def encode(cfg: EncodeConfig, out: str | Path, resume: bool = False, dataset: Da
             raise ValueError(f"encode config key {key!r} must be >= 1, got {getattr(cfg, key)}")
     if cfg.limit < 0:
         raise ValueError(f"encode config key 'limit' must be >= 0, got {cfg.limit}")
+    if cfg.image_size < 0:
+        raise ValueError(f"encode config key 'image_size' must be >= 0, got {cfg.image_size}")
     if not cfg.vae:
         raise ValueError("encode config key 'vae' is empty: give a VAE (or VPM) folder")
-    vae_dir = Path(cfg.vae) / "vae" if (Path(cfg.vae) / "vae").is_dir() else Path(cfg.vae)
-    vae = load_vae(vae_dir).to(device)
+    vpm_dir = _vpm_folder(Path(cfg.vae))
+    vae_dir = vpm_dir / "vae" if vpm_dir is not None else Path(cfg.vae)
+    vae = load_vae(vae_dir / "vae" if (vae_dir / "vae").is_dir() else vae_dir).to(device)
+    size = cfg.image_size or _stored_image_size(cfg, vpm_dir)
+    if size % (2 ** (len(vae.config.block_out_channels) - 1)):
+        raise ValueError(f"encode: image size {size} is not a multiple of the VAE's downsampling")
     if dataset is None:
         if not cfg.data:
             raise ValueError("encode config key 'data' is empty: give a CALVIN-layout split folder")
@@ -104,13 +130,12 @@ def encode(cfg: EncodeConfig, out: str | Path, resume: bool = False, dataset: Da
         )
     if cfg.limit or cfg.every > 1:
         dataset = _Subsample(dataset, cfg.every, cfg.limit)
-    size = vae.config.sample_size
 
     @torch.no_grad()
     def encode_frames(frames: torch.Tensor) -> torch.Tensor:
         return encode_video(vae, frames_to_tensor(frames, size).to(device))  # (N, F, C, h, w)
 
-    source = {**config_to_dict(cfg), "vae_scaling_factor": float(vae.config.scaling_factor)}
+    source = {**config_to_dict(cfg), "image_size": size, "vae_scaling_factor": float(vae.config.scaling_factor)}
     source.pop("device")
     with RunFolder(out, STAGE, cfg, resume=resume, exempt=BOOKKEEPING) as run:
         path = encode_windows(

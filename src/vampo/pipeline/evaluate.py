@@ -103,9 +103,9 @@ def evaluate(cfg: EvaluateConfig, out: str | Path, policy: Any = None, encoder: 
 
 
 def _policy_factory(policy: Any, encoder: Any, seed: int) -> Any:
-    from vampo.eval.controller import PolicyController
+    from vampo.eval.controller import PolicyController, uses_sentence_embeddings
 
-    if encoder is None:
+    if encoder is None and uses_sentence_embeddings(policy):
         from vampo.data.text import SentenceEncoder
 
         encoder = SentenceEncoder()

@@ -19,9 +19,10 @@ from typing import Any
 import torch
 from torch import nn
 
+from vampo.models.text import SentenceEmbeddingText, TextEncoder, cond_from_batch
 from vampo.pipeline.report import plot_curve
 from vampo.rl.grpo import GRPO, Batch, ConditionSampler, GRPOConfig, collate
-from vampo.rl.toy import SyntheticLatents, ToySize, toy_policy, vpm_cond
+from vampo.rl.toy import SyntheticLatents, ToySize, toy_policy
 from vampo.train import LoopConfig, RunFolder, Trainer, read_metrics, resolve_device, torch_threads
 from vampo.train.distributed import DistInfo, collective, init_distributed, reduce_float, shutdown_distributed
 
@@ -77,6 +78,9 @@ class PostTrainConfig:
     eval_size: int = 16
     # Seed of the held-out noise: the same x_T at every evaluation, so the L1 changes are paired.
     eval_seed: int = 1234
+    # Local CLIP text model folder for a CLIP-conditioned VPM whose folder holds no text_encoder/ (a converted
+    # VPP checkpoint holds one); MiniLM VPMs read the cache's `lang_emb`.
+    clip_path: str | None = None
     toy: ToyConfig = field(default_factory=ToyConfig)
 
 
@@ -105,6 +109,13 @@ def build_policy(cfg: PostTrainConfig) -> nn.Module:
     # The VAE (when the folder has one) travels with the post-trained checkpoint, so that `policy/` is a
     # complete VPM folder that `vampo evaluate vpm=` and `vampo train-agm vpm=` take as is.
     return VideoPredictionModel.from_pretrained(path, with_vae=cfg.grpo.reward == "pixel" or (path / "vae").is_dir())
+
+
+def build_text_encoder_for(cfg: PostTrainConfig, policy: nn.Module) -> TextEncoder:
+    """The text encoder of the policy's conditioning (the toy's `lang_emb` token; a VPM's MiniLM or CLIP)."""
+    if cfg.policy == "toy":
+        return SentenceEmbeddingText(cfg.toy.text_dim)
+    return policy.text_encoder_or(cfg.clip_path)
 
 
 def _open_latent_cache(path: str) -> Any:
@@ -146,7 +157,9 @@ def build_datasets(cfg: PostTrainConfig) -> tuple[Any, Any]:
     return _Subset(train, list(range(n - cfg.eval_size))), _Subset(train, list(range(n - cfg.eval_size, n)))
 
 
-def pretrain_toy(policy: nn.Module, dataset: Any, cfg: ToyConfig, seed: int, device: torch.device) -> float:
+def pretrain_toy(
+    policy: nn.Module, dataset: Any, cfg: ToyConfig, seed: int, device: torch.device, cond_fn: Any
+) -> float:
     """SFT warm start with the EDM denoising loss (docs/design.md §1 stage 1) → the last loss; deterministic in seed.
 
     A chassis run without a run folder: nothing to resume, it is rebuilt identically on every rank and on resume.
@@ -160,7 +173,7 @@ def pretrain_toy(policy: nn.Module, dataset: Any, cfg: ToyConfig, seed: int, dev
 
     def loss_fn(step: int, _: torch.Generator):
         idx = torch.randint(len(dataset), (cfg.pretrain.batch_size,), generator=g).tolist()
-        batch = collate([dataset[i] for i in idx], vpm_cond, device)
+        batch = collate([dataset[i] for i in idx], cond_fn, device)
         return denoising_loss(policy, batch.latents, batch.cond, policy.pre, generator=g), {}, len(idx)
 
     return float(trainer.fit(trainer.supervised(loss_fn))["loss"])
@@ -206,18 +219,23 @@ def post_train(cfg: PostTrainConfig, out: str | Path, resume: bool = False) -> d
         with run, torch_threads(cfg.loop.threads):
             dataset, heldout_set = build_datasets(cfg)
             policy = build_policy(cfg).to(device)
+            text_encoder = build_text_encoder_for(cfg, policy).to(device)
+
+            def cond_fn(batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+                return cond_from_batch(batch, text_encoder, device)
+
             if cfg.policy == "toy":
                 # Deterministic, so every rank (and a resumed run) rebuilds the same initial = reference policy;
                 # the trainer then broadcasts rank 0's weights and a resume loads the checkpoint over them.
-                pretrain_toy(policy, dataset, cfg.toy, cfg.loop.seed, device)
+                pretrain_toy(policy, dataset, cfg.toy, cfg.loop.seed, device, cond_fn)
             trainer = Trainer(cfg.loop, policy, run=run, info=info, desc="post-train")
             grpo = GRPO(policy, cfg.grpo, trainer, reward_kwargs=_reward_kwargs(cfg, policy, dataset))
-            heldout = _heldout_batch(heldout_set, cfg.eval_size, device)
+            heldout = _heldout_batch(heldout_set, cfg.eval_size, cond_fn, device)
             sampler = ConditionSampler(len(dataset), cfg.loop.batch_size, cfg.loop.seed, info)
 
             def step_fn(step: int, _: torch.Generator) -> dict[str, Any]:
                 indices = sampler.indices(step)
-                return grpo.iteration(step, collate([dataset[i] for i in indices], vpm_cond, device, keys=indices))
+                return grpo.iteration(step, collate([dataset[i] for i in indices], cond_fn, device, keys=indices))
 
             def eval_fn(step: int) -> dict[str, Any]:
                 return grpo.evaluate(heldout, cfg.eval_seed)
@@ -256,9 +274,9 @@ def _reward_kwargs(cfg: PostTrainConfig, policy: nn.Module, dataset: Any) -> dic
     return {"decode": lambda z: decode(vae, z[None])[0], "chunk": frames}
 
 
-def _heldout_batch(dataset: Any, n: int, device: torch.device) -> Batch | None:
+def _heldout_batch(dataset: Any, n: int, cond_fn: Any, device: torch.device) -> Batch | None:
     n = min(n, len(dataset))
-    return collate([dataset[i] for i in range(n)], vpm_cond, device) if n > 0 else None
+    return collate([dataset[i] for i in range(n)], cond_fn, device) if n > 0 else None
 
 
 def param_sync_max_diff(params: list[nn.Parameter], info: DistInfo) -> float:

@@ -2,8 +2,9 @@
 
     L_video = E_{σ,ε} λ(σ)·||D_θ(x0 + σε, σ, c) − x0||²,  ln σ ~ N(0.7, 1.6²),  λ = (σ²+1)/σ²   (docs/design.md §4)
 
-x0 = the cache's `latents` (B, F, C, h, w); c = {first_latent: x0[:, 0], text: lang_emb as one token}, with the
-text zeroed for `text_dropout` of the samples (unconditional branch for classifier-free guidance).
+x0 = the cache's `latents` (B, F, C, h, w); c = {first_latent: x0[:, 0], text: the VPM's text tokens (`lang_emb`
+as one token, or the CLIP tokens of the instruction `lang`)}, with the text zeroed for `text_dropout` of the
+samples (unconditional branch for classifier-free guidance).
 Runs in the training chassis (`vampo.train`): OUT/run.json, config.yaml, metrics.jsonl, tb/, checkpoints/
 (resumable) and OUT/vpm/ (diffusers layout).
 """
@@ -22,7 +23,7 @@ from torch.utils.data import Dataset
 from vampo.diffusion import denoising_loss, karras_sigmas
 from vampo.eval.video import latent_metrics, sample_with_fixed_noise
 from vampo.models.presets import vpm_preset
-from vampo.models.text import build_text_encoder
+from vampo.models.text import cond_from_batch
 from vampo.models.vae import load_vae, vae_config_of
 from vampo.models.vpm import VideoPredictionModel
 from vampo.pipeline.cache_stage import CacheStageConfig, open_cache
@@ -66,7 +67,7 @@ def build_vpm(init: str, vae: str | None = None, seed: int = 0) -> VideoPredicti
         v = load_vae(vae)
         cfg = vpm.cfg
         cfg = replace(cfg, vae=vae_config_of(v), cond=replace(cfg.cond, first_latent_scale=1 / v.config.scaling_factor))
-        vpm = VideoPredictionModel(vpm.unet, cfg, v)
+        vpm = VideoPredictionModel(vpm.unet, cfg, v, vpm.text_encoder)
     return vpm
 
 
@@ -83,20 +84,7 @@ def with_noise_distribution(
     log.info(
         "training-σ distribution ln σ ~ N(%g, %g²) (init had N(%g, %g²))", new.p_mean, new.p_std, c.p_mean, c.p_std
     )
-    return VideoPredictionModel(vpm.unet, replace(vpm.cfg, cond=new), vpm.vae)
-
-
-def cond_from_batch(batch: dict[str, Any], device: torch.device, text_encoder: Any = None) -> dict[str, Tensor]:
-    """VPM cond from a latent-cache batch: first_latent = frame 0 (B, C, h, w), text tokens (B, L, D).
-
-    Text is `lang_emb` as one token (MiniLM VPMs), or the CLIP tokens of `lang` when a CLIP encoder is given.
-    """
-    latents = batch["latents"].to(device)  # (B, F, C, h, w)
-    if text_encoder is not None and text_encoder.kind == "clip":
-        text = text_encoder(list(batch["lang"]))[0].to(device)  # (B, 20, 512)
-    else:
-        text = batch["lang_emb"].to(device).float()[:, None, :]  # (B, 1, D)
-    return {"first_latent": latents[:, 0], "text": text}
+    return VideoPredictionModel(vpm.unet, replace(vpm.cfg, cond=new), vpm.vae, vpm.text_encoder)
 
 
 def drop_text(cond: dict[str, Tensor], p: float, g: torch.Generator) -> dict[str, Tensor]:
@@ -133,7 +121,7 @@ def heldout_predictions(
     for name, vpm in vpms.items():
         device = next(vpm.parameters()).device
         x0 = batch["latents"].float().to(device)  # (N, F, C, h, w)
-        cond = cond_from_batch(batch, device, text_encoder)
+        cond = cond_from_batch(batch, text_encoder or vpm.text_encoder_or(), device)
         c = vpm.cfg.cond
         sigmas = karras_sigmas(num_steps, c.sigma_min, c.sigma_max, device=device) if num_steps else vpm.sigmas(device)
         x_T = sigmas[0] * torch.randn(
@@ -171,16 +159,13 @@ def pretrain_vpm(cfg: PretrainVPMConfig, out: str | Path, resume: bool = False, 
     with RunFolder(out, STAGE, cfg, resume=resume, tensorboard=cfg.loop.tensorboard, wandb=cfg.loop.wandb,
                    exempt=cfg.loop.resume_exempt()) as run, torch_threads(cfg.loop.threads):  # fmt: skip
         vpm = with_noise_distribution(build_vpm(cfg.init, cfg.vae, cfg.loop.seed), cfg.p_mean, cfg.p_std).to(device)
-        c = vpm.cfg.cond
-        text_encoder = build_text_encoder(c.text_encoder, c.text_dim, c.text_tokens, cfg.clip_path)
-        if c.text_encoder == "clip":
-            text_encoder.to(device)
+        text_encoder = vpm.text_encoder_or(cfg.clip_path).to(device)
         trainer = Trainer(cfg.loop, vpm.unet, run=run, desc="pretrain-vpm")
 
         def loss_fn(i: int, g: torch.Generator):
             batch = _batch(dataset, sample_indices(train_n, cfg.loop.batch_size, g))
             x0 = batch["latents"].to(device)
-            cond = drop_text(cond_from_batch(batch, device, text_encoder), cfg.text_dropout, g)
+            cond = drop_text(cond_from_batch(batch, text_encoder, device), cfg.text_dropout, g)
             return denoising_loss(vpm, x0, cond, vpm.pre, generator=g), {}, x0.shape[0]
 
         def evaluate(i: int) -> dict[str, Any]:

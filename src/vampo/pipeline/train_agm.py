@@ -1,8 +1,8 @@
 """Stage 2/4: train the Video Former + AGM on first-step features of a frozen VPM (`vampo train-agm`).
 
-    L_action = E_{σ,ε} λ(σ)·||D_φ(a + σε, σ, c_a) − a||²,  ln σ ~ N(−1.2, 1.2²), σ_data = 0.5  (EDM)
+    L_action = E_{σ,ε} λ(σ)·||D_φ(a + σε, σ, c_a) − a||²,  σ_data = 0.5  (EDM; σ density per `agm.sigma_density`)
 
-c_a = (Video Former(first-step features of both cameras), goal = lang_emb). Features come from ONE VPM
+c_a = (Video Former(first-step features of both cameras), goal of the instruction). Features come from ONE VPM
 forward at σ_0 = 700 under no_grad: by default extracted once per window before training (`feature_cache`,
 one seeded x_T per window; 5× faster at tiny scale), or from a fresh x_T per window and step as VPP trains.
 Runs in the training chassis (`vampo.train`): OUT/run.json, config.yaml, metrics.jsonl, tb/, checkpoints/
@@ -20,9 +20,8 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 from tqdm.auto import tqdm
 
-from vampo.models.policy import VideoActionPolicy
+from vampo.models.policy import VideoActionPolicy, load_goal_encoder
 from vampo.models.presets import policy_preset
-from vampo.models.text import build_text_encoder
 from vampo.models.vpm import VideoPredictionModel
 from vampo.pipeline.cache_stage import CacheStageConfig, open_cache
 from vampo.train import LoopConfig, RunFolder, Trainer, resolve_device, sample_indices, torch_threads
@@ -58,6 +57,9 @@ class TrainAGMConfig(CacheStageConfig):
     # Snap the executed gripper action to ±1 (CALVIN's binary gripper); None keeps the preset's. MetaWorld's
     # experts grip with partial effort, so its data wants False (docs/metaworld.md).
     binarize_gripper: bool | None = None
+    # A policy folder whose `goal_encoder/` (VPP's OpenAI CLIP text tower, e.g. a `vampo convert vpp` output) a
+    # fresh head with goal "openai_clip" (the vpp preset) embeds its goals with; None otherwise.
+    goal_encoder: str | None = None
     # A policy folder, or "shipped", whose Video Former + AGM weights start training (the demo retrains the
     # base AGM on post-trained features this way); None = a fresh init of preset `policy`.
     init: str | None = None
@@ -83,8 +85,7 @@ def _inputs(policy: VideoActionPolicy, batch: dict, device: torch.device):
     first = [b["latents"][:, 0].to(device)]
     if len(policy.cfg.cameras) > 1:
         first.append(b["latents_gripper"][:, 0].to(device))
-    clip = policy.vpm.cfg.cond.text_encoder == "clip"
-    tokens, goal = policy.text(list(b["lang"]) if clip else b["lang_emb"].float())
+    tokens, goal = policy.text_of(b)
     proprio = None
     if policy.uses_proprio:
         if "robot_obs" not in b:
@@ -178,12 +179,17 @@ def build_policy(cfg: TrainAGMConfig, vpm: VideoPredictionModel, device: torch.d
         return policy.to(device)
     with torch.random.fork_rng():
         torch.manual_seed(cfg.loop.seed)
-        c = vpm.cfg.cond
-        text = build_text_encoder(c.text_encoder, c.text_dim, c.text_tokens, cfg.clip_path)
+        text = vpm.text_encoder_or(cfg.clip_path)
         preset = policy_preset(cfg.policy or "tiny")
         if cfg.binarize_gripper is not None:
             preset = replace(preset, binarize_gripper=cfg.binarize_gripper)
-        return VideoActionPolicy(vpm, preset, text).to(device)
+        goal = None
+        if preset.goal == "openai_clip":
+            if cfg.goal_encoder is None:
+                raise ValueError(f"train-agm: preset {cfg.policy!r} embeds goals with VPP's OpenAI CLIP text tower; "
+                                 "set goal_encoder=POLICY_DIR (a `vampo convert vpp` output)")  # fmt: skip
+            goal = load_goal_encoder(Path(cfg.goal_encoder))
+        return VideoActionPolicy(vpm, preset, text, goal).to(device)
 
 
 def train_agm(

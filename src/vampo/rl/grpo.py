@@ -128,19 +128,25 @@ class Batch:
 def collate(
     items: Sequence[dict[str, Any]], cond_fn: CondFn, device: torch.device | str, keys: Sequence[int] | None = None
 ) -> Batch:
-    """Stack latent-cache items (`latents`, `lang_emb`) into a `Batch` (partial batches work).
+    """Stack latent-cache items into a `Batch` (partial batches work); `cond_fn` builds the denoiser cond from
+    {"latents": (B, F, C, h, w), "lang_emb": (B, D) and "lang": B strings, where the items have them}.
 
     `keys` are the condition ids (dataset indices); by default each item's `index`, else its position.
     """
     if not items:
         raise ValueError("cannot collate an empty batch")
-    for k in ("latents", "lang_emb"):
-        if k not in items[0]:
-            raise ValueError(f"dataset items need key {k!r} (docs/interfaces.md latent cache); got {sorted(items[0])}")
-    tensors = {k: torch.stack([torch.as_tensor(it[k]) for it in items]).to(device) for k in ("latents", "lang_emb")}
+    if "latents" not in items[0]:
+        raise ValueError(f"dataset items need key 'latents' (docs/interfaces.md latent cache); got {sorted(items[0])}")
+    batch: dict[str, Any] = {
+        k: torch.stack([torch.as_tensor(it[k]) for it in items]).to(device)
+        for k in ("latents", "lang_emb")
+        if k in items[0]
+    }
+    if "lang" in items[0]:
+        batch["lang"] = [str(it["lang"]) for it in items]
     if keys is None:
         keys = [int(it.get("index", i)) for i, it in enumerate(items)]
-    return Batch(latents=tensors["latents"].float(), cond=cond_fn(tensors), keys=[int(k) for k in keys])
+    return Batch(latents=batch["latents"].float(), cond=cond_fn(batch), keys=[int(k) for k in keys])
 
 
 class ConditionSampler:

@@ -14,6 +14,7 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from vampo.diffusion import SVD_VPRED, EDMDenoiser
+from vampo.models.text import SentenceEmbeddingText, cond_from_batch
 
 
 @dataclass(frozen=True)
@@ -60,9 +61,8 @@ def toy_policy(size: ToySize = ToySize(), seed: int = 0) -> EDMDenoiser:
 
 
 def vpm_cond(batch: dict[str, Tensor]) -> dict[str, Tensor]:
-    """Denoiser cond from a latent-cache batch: `first_latent` (B, C, h, w) = frame 0, `text` (B, 1, D)."""
-    latents = batch["latents"]  # (B, F, C, h, w)
-    return {"first_latent": latents[:, 0], "text": batch["lang_emb"][:, None, :]}
+    """The toy's cond through the one conditioning path (`cond_from_batch`): `lang_emb` (B, D) as one text token."""
+    return cond_from_batch(batch, SentenceEmbeddingText(batch["lang_emb"].shape[-1]), batch["latents"].device)
 
 
 class SyntheticLatents(Dataset):
