@@ -66,3 +66,20 @@ def test_errors_name_the_file(tmp_path):
 
 def test_parse_overrides_nested():
     assert parse_overrides(["a.b=1", "a.c=x", "d=1.5"]) == {"a": {"b": 1, "c": "x"}, "d": 1.5}
+
+
+def test_gpu_scale_presets_lint():
+    """The presets a GPU user launches carry the memory settings the paper's scale needs (docs/design.md §11)."""
+    from vampo.config import load_config
+    from vampo.pipeline.post_train import PostTrainConfig
+    from vampo.pipeline.pretrain_vpm import PretrainVPMConfig
+    from vampo.pipeline.train_agm import TrainAGMConfig
+
+    post = load_config(PostTrainConfig, "svd", stage="post_train")
+    pre = load_config(PretrainVPMConfig, "svd", stage="pretrain_vpm")
+    agm = load_config(TrainAGMConfig, "vpp", stage="train_agm")
+    for cfg in (post, pre, agm):
+        assert cfg.loop.mixed_precision == "bf16"
+    assert post.loop.gradient_checkpointing and pre.loop.gradient_checkpointing  # the trained UNet recomputes
+    assert 0 < post.grpo.tail_chunk < post.grpo.group_size * post.loop.batch_size  # the ODE tail in chunks
+    assert not agm.feature_cache  # features on the fly: a CALVIN-sized cache would not fit a disk

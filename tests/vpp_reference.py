@@ -291,16 +291,22 @@ def ref_encode_text(state: dict[str, Tensor], ids: Tensor) -> Tensor:
     return x[torch.arange(x.shape[0]), ids.argmax(dim=-1)] @ w["text_projection"]
 
 
-def _tiny_bpe_tokenizer(path):
-    """A CLIPTokenizer with a few real merges ('the', 'open'), tokens a–z, and CLIP's two special tokens."""
-    from transformers import CLIPTokenizer
-
+def tiny_bpe_vocab() -> tuple[dict[str, int], list[str]]:
+    """(vocab, merges) of a tiny CLIP BPE: tokens a–z, a few real merges ('the', 'open'), CLIP's special tokens."""
     letters = [chr(c) for c in range(ord("a"), ord("z") + 1)]
     vocab = {t: i for i, t in enumerate(letters + [c + "</w>" for c in letters])}
     merges = ["t h", "th e</w>", "o p", "op e", "ope n</w>"]
     for m in merges:
         vocab[m.replace(" ", "")] = len(vocab)
     vocab["<|startoftext|>"], vocab["<|endoftext|>"] = len(vocab), len(vocab) + 1  # the largest ids, as in CLIP
+    return vocab, merges
+
+
+def _tiny_bpe_tokenizer(path):
+    """A CLIPTokenizer of `tiny_bpe_vocab()`, written to `path`."""
+    from transformers import CLIPTokenizer
+
+    vocab, merges = tiny_bpe_vocab()
     path.mkdir(parents=True, exist_ok=True)
     (path / "vocab.json").write_text(json.dumps(vocab))
     (path / "merges.txt").write_text("#version: 0.2\n" + "\n".join(merges) + "\n")

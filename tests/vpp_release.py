@@ -24,6 +24,7 @@ from vampo.models.presets import AGMConfig
 from vpp_reference import (
     clip_text_shapes,
     random_state,
+    tiny_bpe_vocab,
     vpp_converted,
     vpp_inner_model_shapes,
     vpp_video_former_shapes,
@@ -46,21 +47,11 @@ class VPPRelease:
     state: dict[str, Tensor]  # what last.pt holds under "model"
 
 
-def _vocab() -> tuple[dict[str, int], list[str]]:
-    letters = [chr(c) for c in range(ord("a"), ord("z") + 1)]
-    vocab = {t: i for i, t in enumerate(letters + [c + "</w>" for c in letters])}
-    merges = ["t h", "th e</w>", "o p", "op e", "ope n</w>"]
-    for m in merges:
-        vocab[m.replace(" ", "")] = len(vocab)
-    vocab["<|startoftext|>"], vocab["<|endoftext|>"] = len(vocab), len(vocab) + 1  # the largest ids, as in CLIP
-    return vocab, merges
-
-
 def write_clip(path: Path, seed: int = 0):
     """The HF CLIP text folder (config, weights, tokenizer); returns the model."""
     from transformers import CLIPTextConfig, CLIPTextModelWithProjection, CLIPTokenizer
 
-    vocab, merges = _vocab()
+    vocab, merges = tiny_bpe_vocab()
     path.mkdir(parents=True, exist_ok=True)
     (path / "vocab.json").write_text(json.dumps(vocab))
     (path / "merges.txt").write_text("#version: 0.2\n" + "\n".join(merges) + "\n")
@@ -108,7 +99,7 @@ def vpp_state(text_model, seed: int = 0) -> dict[str, Tensor]:
     vf = random_state(vpp_video_former_shapes(FEATURE_DIM, VF_DIM, VF_DEPTH, VF_HEADS, VF_DIM_HEAD, FRAMES, LATENTS),
                       seed)  # fmt: skip
     inner = random_state(vpp_inner_model_shapes(AGM), seed + 1)
-    vocab = len(_vocab()[0])
+    vocab = len(tiny_bpe_vocab()[0])
     goal = random_state(clip_text_shapes(vocab=vocab, ctx=77, width=GOAL_WIDTH, layers=1, embed=GOAL_DIM), seed + 2)
     g = torch.Generator().manual_seed(seed + 3)
     goal["token_embedding.weight"] = 0.5 * torch.randn(vocab, GOAL_WIDTH, generator=g)

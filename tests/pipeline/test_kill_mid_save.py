@@ -8,12 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from vampo.data.latents import encode_windows
-from vampo.models import VideoPredictionModel
 from vampo.models.checkpoint import read_state_dict
-from vampo.models.presets import TINY_VPM
 from vampo.models.synthetic import SyntheticWindows
-from vampo.models.vae import encode_video, frames_to_tensor
 from vampo.train import LoopConfig
 from vampo.train import checkpoint as ckpt_mod
 from vampo.train.checkpoint import complete_checkpoints
@@ -43,22 +39,6 @@ def die_in_second_checkpoint(monkeypatch):
     return lambda: monkeypatch.setattr(ckpt_mod, "save_file", real)
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory) -> Path:
-    """A seeded tiny VPM (with its VAE) at root/vpm and a latent cache of 8 synthetic windows at root/c."""
-    root = tmp_path_factory.mktemp("kill")
-    torch.manual_seed(0)
-    vpm = VideoPredictionModel.from_config(TINY_VPM).eval()
-    vpm.save_pretrained(root / "vpm")
-
-    @torch.no_grad()
-    def enc(frames):
-        return encode_video(vpm.vae, frames_to_tensor(frames, 64))
-
-    encode_windows(SyntheticWindows(n=8, num_frames=2, size=64), enc, root / "c", shard_size=8)
-    return root
-
-
 def _stage(name: str, root: Path):
     """(run(out, resume), the folder of the model the stage saves) for one stage at toy size."""
     if name == "train-vae":
@@ -81,6 +61,13 @@ def _stage(name: str, root: Path):
         return (lambda out, resume: train_agm(cfg, out, resume=resume, progress=False)), "policy/agm"
     from vampo.pipeline.post_train import PostTrainConfig, ToyConfig, post_train
 
+    if name == "post-train-lora":  # the tiny VPM with rank-4 adapters (the saved VPM has them merged)
+        from vampo.models.lora import LoRAConfig
+
+        cfg = PostTrainConfig(policy=str(root / "vpm"), latents=str(root / "c"), eval_size=2,
+                              lora=LoRAConfig(rank=4), loop=LoopConfig(**{**LOOP, "lr": 1e-3}))  # fmt: skip
+        cfg.grpo.group_size, cfg.grpo.num_steps, cfg.grpo.sigma_max = 2, 3, 80.0
+        return (lambda out, resume: post_train(cfg, out, resume=resume)), "policy/unet"
     warm = LoopConfig(steps=5, progress=False, tensorboard=False)
     cfg = PostTrainConfig(eval_size=2, toy=ToyConfig(dataset_size=8, pretrain=warm),
                           loop=LoopConfig(**{**LOOP, "log_every": 1}, eval_every=2, eval_at_start=True))  # fmt: skip
@@ -95,7 +82,7 @@ def _weights(folder: Path) -> dict[str, torch.Tensor]:
     raise FileNotFoundError(folder)
 
 
-@pytest.mark.parametrize("stage", ["train-vae", "pretrain-vpm", "train-agm", "post-train"])
+@pytest.mark.parametrize("stage", ["train-vae", "pretrain-vpm", "train-agm", "post-train", "post-train-lora"])
 def test_a_kill_mid_save_then_resume_equals_an_uninterrupted_run(stage, cache, tmp_path, die_in_second_checkpoint):
     run, saved = _stage(stage, cache)
     restore = die_in_second_checkpoint

@@ -1,9 +1,6 @@
-"""`vampo post-train` end to end on the toy model: run folder, resume, errors, and 2-process torchrun."""
+"""`vampo post-train` end to end on the toy model: run folder, resume, errors (torchrun: test_torchrun_stages.py)."""
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -57,41 +54,6 @@ def test_no_share_first_step_flag_and_bad_keys(tmp_path, capsys):
     assert "grpo.bogus" in capsys.readouterr().err
     assert _run(tmp_path / "bad2", "grpo.num_minibatches=3") == 2
     assert "grpo.num_minibatches" in capsys.readouterr().err
-
-
-@pytest.mark.slow
-def test_torchrun_two_cpu_ranks_stay_in_sync_and_draw_different_groups(tmp_path):
-    out = tmp_path / "ddp"
-    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_PORT")}
-    cmd = [
-        sys.executable,
-        "-m",
-        "torch.distributed.run",
-        "--standalone",
-        "--nproc_per_node",
-        "2",
-        "-m",
-        "vampo",
-        "post-train",
-        "--preset",
-        "smoke",
-        "--out",
-        str(out),
-        *FAST,
-        "loop.steps=3",
-    ]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    rows = read_metrics(out / "metrics.jsonl")
-    train = [r for r in rows if "reward_mean" in r]
-    assert len(train) == 3
-    for r in train:
-        keys_r0, keys_r1 = r["rank_keys"]
-        assert keys_r0 != keys_r1  # different conditions per rank
-        assert r["rank_noise_sum"][0] != r["rank_noise_sum"][1]  # different noise per rank
-    final = rows[-1]
-    assert final["world_size"] == 2 and final["param_sync_max_diff"] == 0.0  # identical parameters after the run
-    assert not list(out.glob("rank*"))  # only rank 0 wrote
 
 
 @pytest.mark.parametrize("preset", ["smoke", "toy", "full", "svd"])

@@ -194,19 +194,54 @@ def test_first_step_callback_reaches_the_rollout(batch):
     assert seen[0] == (0, 3)  # one first-step forward per condition (where features are captured)
 
 
+def _count_forwards(monkeypatch, classes: tuple[type, ...]) -> dict[str, int]:
+    """Calls of each class's forward (recomputations included: they call forward, not always the module)."""
+    counts = {c.__name__: 0 for c in classes}
+    for cls in classes:
+        real = cls.forward
+
+        def forward(self, *a, _real=real, _name=cls.__name__, **k):
+            counts[_name] += 1
+            return _real(self, *a, **k)
+
+        monkeypatch.setattr(cls, "forward", forward)
+    return counts
+
+
 @pytest.mark.slow
-def test_tiny_vpm_with_gradient_checkpointing():
+def test_tiny_vpm_gradient_checkpointing_recomputes_during_the_update(monkeypatch):
+    """GRPO's update runs with dropout off (eval mode): checkpointing must stay on there — every resnet and
+    temporal block of the update's forward runs once more (the recompute in backward) than without it."""
+    from diffusers.models.attention import TemporalBasicTransformerBlock
+    from diffusers.models.resnet import SpatioTemporalResBlock
+    from diffusers.models.unets.unet_3d_blocks import UNetMidBlockSpatioTemporal
+
     from vampo.models.presets import vpm_preset
     from vampo.models.vpm import VideoPredictionModel
 
-    torch.manual_seed(0)
-    model = VideoPredictionModel.from_config(vpm_preset("tiny"), with_vae=False)
-    f, c, h, w = model.latent_shape()
-    gen = torch.Generator().manual_seed(0)
-    latents = torch.randn(1, 2, c, h, w, generator=gen)  # 2 frames keep it fast
-    text = torch.randn(1, 1, model.cfg.cond.text_dim, generator=gen)
-    b = Batch(latents=latents, cond={"first_latent": latents[:, 0], "text": text}, keys=[0])
-    g = _grpo(model, loop=dict(batch_size=1, gradient_checkpointing=True), group_size=2, num_steps=2)
-    assert model.unet.is_gradient_checkpointing
-    m = g.iteration(0, b)
-    assert m["first_ratio_dev"] == 0.0 and m["grad_norm"] > 0
+    counted = {}
+    for ckpt in (False, True):
+        torch.manual_seed(0)
+        model = VideoPredictionModel.from_config(vpm_preset("tiny"), with_vae=False)
+        f, c, h, w = model.latent_shape()
+        gen = torch.Generator().manual_seed(0)
+        latents = torch.randn(1, 2, c, h, w, generator=gen)  # 2 frames keep it fast
+        text = torch.randn(1, 1, model.cfg.cond.text_dim, generator=gen)
+        b = Batch(latents=latents, cond={"first_latent": latents[:, 0], "text": text}, keys=[0])
+        g = _grpo(model, loop=dict(batch_size=1, gradient_checkpointing=ckpt), group_size=2, num_steps=2)
+        assert model.unet.is_gradient_checkpointing == ckpt
+        with monkeypatch.context() as mp:
+            counts = _count_forwards(mp, (SpatioTemporalResBlock, TemporalBasicTransformerBlock,
+                                          UNetMidBlockSpatioTemporal))  # fmt: skip
+            with torch.no_grad():  # the rollout's share of the forwards (no gradients: never recomputed)
+                g.do_rollout(b, g.generator(0))
+            rollout_counts = dict(counts)
+            m = g.iteration(0, b)
+        assert m["first_ratio_dev"] == 0.0 and m["grad_norm"] > 0
+        counted[ckpt] = {k: v - 2 * rollout_counts[k] for k, v in counts.items()}  # the update's forwards
+    off, on = counted[False], counted[True]
+    assert all(v > 0 for v in off.values())
+    assert on["TemporalBasicTransformerBlock"] == 2 * off["TemporalBasicTransformerBlock"]  # ours (diffusers: none)
+    # diffusers runs the mid block's first resnet outside its checkpoint: once per mid-block call
+    mid = off["UNetMidBlockSpatioTemporal"]
+    assert on["SpatioTemporalResBlock"] == 2 * off["SpatioTemporalResBlock"] - mid

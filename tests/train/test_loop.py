@@ -142,3 +142,31 @@ def test_fp16_and_bf16_autocast_run_on_cpu(tmp_path):
         net, trainer = _fit(tmp_path / mp, _loop(steps=12, mixed_precision=mp))
         assert trainer.updates >= 6 and trainer.updates + trainer.skipped == 12 and torch.isfinite(_params(net)).all()
     assert trainer.scaler.get_scale() < 2**16  # fp16's first steps overflowed, the scaler came down
+
+
+def test_8bit_adamw_trains_and_resumes_exactly(tmp_path):
+    """bitsandbytes' AdamW8bit (its 8-bit moments need ≥ 4096 elements): nested state through safetensors + JSON."""
+    pytest.importorskip("bitsandbytes", reason="loop.optimizer=adamw8bit needs bitsandbytes (vampo[gpu])")
+
+    def fit(out, steps, resume=False):
+        torch.manual_seed(0)
+        net = nn.Linear(128, 64)  # 8192 weights: quantised moments
+        loop = _loop(steps=steps, optimizer="adamw8bit", lr=1e-2)
+        with RunFolder(out, "test", loop, resume=resume, exempt=loop.resume_exempt() + ("steps",)) as run:
+            trainer = Trainer(loop, net, run=run, desc="t")
+
+            def loss_fn(i, g):
+                x = torch.randn(loop.batch_size, 128, generator=g)
+                return (net(x) - x[:, :64]).pow(2).mean(), {}, x.shape[0]
+
+            trainer.fit(trainer.supervised(loss_fn), resume=resume)
+        return net, trainer
+
+    straight, tr = fit(tmp_path / "a", 6)
+    state = tr.opt.state[next(iter(straight.parameters()))]
+    assert state["state1"].dtype == torch.uint8  # the moments really are 8-bit
+    fit(tmp_path / "b", 4)
+    resumed, _ = fit(tmp_path / "b", 6, resume=True)
+    assert torch.equal(_params(straight), _params(resumed))
+    rows = read_metrics(tmp_path / "a" / "metrics.jsonl")
+    assert rows[-1]["loss"] < rows[0]["loss"]

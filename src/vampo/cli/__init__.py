@@ -64,6 +64,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    if not args.verbose:  # bitsandbytes (imported by diffusers when installed) looks for optional hub kernels and
+        # warns, offline, on every command; nothing in it concerns the run
+        for name in ("kernels", "bitsandbytes.backends.cpu.ops"):
+            logging.getLogger(name).setLevel(logging.ERROR)
     if not getattr(args, "handler", None):
         parser.print_help()
         return 0

@@ -271,6 +271,42 @@ class ConvertVPPCommand(Command):
         return {"out": str(out), "mapped": record["mapped"], "dropped": len(record["dropped"])}
 
 
+# The stages `vampo plan` sizes (vampo.pipeline.plan.STAGE_NAMES; listed here so that `vampo --help` imports no torch).
+PLAN_STAGES = ("post-train", "pretrain-vpm", "train-agm")
+
+
+@dataclass
+class PlanCommand(Command):
+    name: str = "plan"
+    help: str = "per-rank GPU memory of a training stage (weights, gradients, AdamW, EMA, activations) before launch"
+    description: str | None = (
+        "Resolves the stage's config (--preset + key=value overrides, as the stage does), builds its models on the "
+        "meta device and counts weights, gradients, AdamW moments, EMA/KL-reference copies and frozen parts exactly; "
+        "activations are measured by running the stage's forward/backward code on fake tensors at the config's "
+        "shapes. Says whether the per-rank peak fits 80 / 40 / 24 GB. No GPU, weights or data needed."
+    )
+    group: str | None = None
+    group_help: str | None = None
+
+    def add_arguments(self, p: argparse.ArgumentParser) -> None:
+        p.add_argument("--stage", required=True, choices=PLAN_STAGES, help="the training stage to plan")
+        p.add_argument("--preset", default="smoke", help="the stage's preset (smoke | full | svd | vpp | ...) or a "
+                       "YAML file (default smoke)")  # fmt: skip
+        p.add_argument("--vpm", default=None, metavar="PRESET|DIR",
+                       help="the VPM to size: a preset (tiny, svd) or a VPM folder (its config.json files are read, "
+                       "not its weights); replaces post-train's policy, pretrain-vpm's init, train-agm's "
+                       "vpm")  # fmt: skip
+        p.add_argument("--json", action="store_true", help="print the plan as one JSON line instead of a table")
+        p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. grpo.group_size=4")
+
+    def run(self, args: argparse.Namespace) -> Any:
+        from vampo.pipeline.plan import format_plan, plan_stage
+
+        plan = plan_stage(args.stage, args.preset, list(args.overrides), vpm=args.vpm)
+        print(json.dumps(plan.to_json()) if args.json else format_plan(plan))
+        return 0
+
+
 # ---- the registry ----------------------------------------------------------------------------------------------
 
 P = "vampo.pipeline."
@@ -279,6 +315,7 @@ COMMANDS: list[Command] = [
     GenerateCommand(),
     CheckCommand(),
     ConvertVPPCommand(),
+    PlanCommand(),
     StageCommand("encode", P + "encode", "EncodeConfig", "encode", "encode a CALVIN-layout split into a latent cache",
                  summary=_out),  # fmt: skip
     StageCommand("train-vae", P + "train_vae", "TrainVAEConfig", "train_vae", "train the tiny VAE on frames"),

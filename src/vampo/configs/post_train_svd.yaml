@@ -13,6 +13,7 @@ grpo:
   l1_weight: 1.0
   cos_weight: 1.0
   reward: latent_per_frame   # the reference code's per-frame reward and advantage
+  tail_chunk: 16         # clips per UNet call in the ODE tail and the held-out evaluation (B·G = 64 at once: 1024 frames)
 loop:
   steps: 1400            # paper: best at 1400 (400 already helps)
   batch_size: 8          # paper Table S2 (per rank)

@@ -4,6 +4,7 @@ clip_path: null  # the VPM folder's text_encoder/ (a converted VPP checkpoint); 
 goal_encoder: null  # without init: a converted VPP policy folder, whose goal_encoder/ embeds the goals
 heldout: 256
 save_vpm: false
+feature_cache: false  # features on the fly, as VPP trains: a cache of CALVIN's windows would take ≈ 5 TB (42 MB each)
 loop:
   steps: 40000
   batch_size: 64

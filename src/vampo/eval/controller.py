@@ -14,6 +14,14 @@ def uses_sentence_embeddings(policy: Any) -> bool:
     return getattr(getattr(policy, "text_encoder", None), "kind", "minilm") != "clip"
 
 
+def policy_device(policy: Any) -> torch.device:
+    """The device of a learned policy's weights (CPU for one without parameters)."""
+    if hasattr(policy, "_device"):
+        return policy._device()
+    params = policy.parameters() if hasattr(policy, "parameters") else iter(())
+    return next(params, torch.empty(0)).device
+
+
 class PolicyController:
     """A learned policy with `predict_actions(obs_batch, lang_batch, generator) -> (B, K, 7)`.
 
@@ -33,7 +41,8 @@ class PolicyController:
             raise ValueError("this policy reads sentence embeddings (lang_emb): pass a sentence encoder")
         self.lang = np.zeros((n, encoder.dim), np.float32) if self.embed else None
         self.texts = [""] * n
-        self.generator = torch.Generator().manual_seed(seed)
+        # On the policy's device: its x_T and AGM noise are drawn there (a CPU generator cannot draw CUDA noise).
+        self.generator = torch.Generator(device=policy_device(policy)).manual_seed(seed)
         self._instruction = instruction
 
     def begin(self, state: Mapping[str, np.ndarray], tasks: Sequence[str | None], mask: np.ndarray) -> None:

@@ -35,16 +35,22 @@ def policy_jacobians(
     the robot state for AGMs that read it (held fixed: J is taken with respect to the visual features only).
     """
     b = first_latents[0].shape[0]
+    device = first_latents[0].device  # the policy's: its noise is drawn there
+
+    def gen(s: int) -> torch.Generator:
+        return torch.Generator(device=device).manual_seed(s)
+
     out = []
     for i in progress(range(b)) if progress is not None else range(b):
         feats = policy.features([z[i : i + 1] for z in first_latents], text_tokens[i : i + 1],
-                                torch.Generator().manual_seed(seed + i)).float()  # (1, F, N, C)  # fmt: skip
+                                gen(seed + i)).float()  # (1, F, N, C)  # fmt: skip
 
         def fn(v: Tensor, i: int = i) -> Tensor:
             cond = policy.agm_cond(v, goal[i : i + 1], None if proprio is None else proprio[i : i + 1])
-            g = torch.Generator().manual_seed(10_000 + seed + i)  # the same AGM noise on every call
+            g = gen(10_000 + seed + i)  # the same AGM noise on every call
             return policy.agm.sample(cond, g, differentiable=True)  # (1, K, 7)
 
+        # The random projection is drawn on the CPU (the analysis moves it to the features' device).
         out.append(action_feature_jacobian(fn, feats, projection_dim, torch.Generator().manual_seed(seed)))
     return out
 

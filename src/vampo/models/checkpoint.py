@@ -146,10 +146,22 @@ def check_state_dict(module: nn.Module, state: dict[str, torch.Tensor], source: 
         raise ValueError(f"{source}: checkpoint does not match the model ({'; '.join(problems)})")
 
 
-def load_checked(module: nn.Module, state: dict[str, torch.Tensor], source: str) -> nn.Module:
-    """Check then load `state` into `module` in place (strict); dtypes are cast to the module's."""
+def load_checked(module: nn.Module, state: dict[str, torch.Tensor], source: str, assign: bool = False) -> nn.Module:
+    """Check then load `state` into `module` (strict); dtypes are cast to the module's.
+
+    `assign=True` makes the state's tensors the module's parameters (no copy): for a module built on the meta
+    device, so a 1.5 B-parameter UNet exists once in host memory and is never randomly initialised.
+    """
     check_state_dict(module, state, source)
-    module.load_state_dict(state, strict=True, assign=False)
+    if not assign:
+        module.load_state_dict(state, strict=True, assign=False)
+        return module
+    current = module.state_dict(keep_vars=True)
+    state = {k: v.to(current[k].dtype) for k, v in state.items()}
+    module.load_state_dict(state, strict=True, assign=True)
+    left = [n for n, t in [*module.named_parameters(), *module.named_buffers()] if t.is_meta]
+    if left:
+        raise ValueError(f"{source}: no weights for {', '.join(left[:8])} (not in the checkpoint, not persistent)")
     return module
 
 

@@ -287,7 +287,8 @@ class VideoPredictionModel(EDMDenoiser):
         if raw.get("_class_name") not in (None, "UNetSpatioTemporalConditionModel"):
             raise ValueError(f"{path / 'unet' / CONFIG}: _class_name {raw['_class_name']!r} is not an SVD UNet")
         try:
-            unet = UNetSpatioTemporalConditionModel.from_config(raw)
+            with torch.device("meta"):  # shapes only: the checkpoint's tensors become the weights (one host copy)
+                unet = UNetSpatioTemporalConditionModel.from_config(raw)
         except (TypeError, ValueError, KeyError, IndexError) as e:  # diffusers checks little; its errors name no file
             problem = f"{type(e).__name__}: {e}"
             raise ValueError(f"{path / 'unet' / CONFIG}: cannot build the UNet from it ({problem})") from e
@@ -315,5 +316,5 @@ class VideoPredictionModel(EDMDenoiser):
             else DIFFUSERS_WEIGHTS.replace(".safetensors", f".{variant}.safetensors")
         )
         state = read_state_dict(path / "unet", weights)
-        load_checked(unet, state, str(path / "unet"))
+        load_checked(unet, state, str(path / "unet"), assign=True)
         return cls(unet.eval(), cfg, vae, text_encoder)

@@ -27,7 +27,7 @@ from torch import Tensor
 from vampo.envs.protocol import EvalSettings, get_env
 from vampo.envs.tabletop.environment import TabletopEval
 from vampo.pipeline.report import plot_spectrum
-from vampo.train import RunFolder, torch_threads
+from vampo.train import RunFolder, resolve_device, torch_threads
 
 if TYPE_CHECKING:
     from vampo.models.policy import VideoActionPolicy
@@ -66,6 +66,8 @@ class AnalyzeERConfig:
     policy_seed: int = 0
     # torch CPU threads (0 = torch's default; the tiny models run fastest, and steadiest, on 1).
     threads: int = 0
+    # Where the policies run: "auto" (CUDA when present), "cpu", "cuda" or "cuda:N".
+    device: str = "auto"
 
 
 @dataclass
@@ -150,7 +152,7 @@ def policy_inputs(policy: VideoActionPolicy, states: ERStates) -> tuple[list[Ten
         if missing:
             keys = [CAMERA_LATENT_KEYS.get(c, c) for c in missing]
             raise ValueError(f"latent cache has no {keys} for camera(s) {missing}; re-encode with gripper=true")
-        first = [states.latents[c] for c in policy.cfg.cameras]
+        first = [states.latents[c].to(policy._device()) for c in policy.cfg.cameras]
     if policy.vpm.cfg.cond.text_encoder == "clip":
         tokens, goal = policy.text(states.instructions)
     else:
@@ -161,7 +163,7 @@ def policy_inputs(policy: VideoActionPolicy, states: ERStates) -> tuple[list[Ten
     if policy.uses_proprio:
         if states.robot_obs is None:
             raise ValueError("the states have no robot_obs, which this policy's AGM reads (re-encode the cache)")
-        proprio = states.robot_obs
+        proprio = states.robot_obs.to(policy._device())
     return first, tokens, goal, proprio
 
 
@@ -191,7 +193,8 @@ def analyze_er(
     else:
         policies = load_policies(cfg)
     out = Path(out)
-    with RunFolder(out, STAGE, cfg, resume=resume) as runlog, torch_threads(cfg.threads):
+    device = resolve_device(cfg.device)  # a CUDA request on a CPU machine fails before the run folder
+    with RunFolder(out, STAGE, cfg, resume=resume, exempt=("device",)) as runlog, torch_threads(cfg.threads):
         states = latent_states(cfg) if cfg.latents else env_states(cfg)
         if states.lang_emb is None and any(p.vpm.cfg.cond.text_encoder != "clip" for p in policies.values()):
             if encoder is None:
@@ -202,6 +205,7 @@ def analyze_er(
         results: dict[str, dict[str, Any]] = {}
         for step, (name, policy) in enumerate(policies.items()):
             t0 = time.time()
+            policy = policy.to(device)
             first, tokens, goal, proprio = policy_inputs(policy, states)
             bar = None if not progress else (lambda it, name=name: tqdm(it, desc=f"ER {name}", leave=False))
             jacs = policy_jacobians(policy, first, tokens, goal, cfg.projection_dim, cfg.policy_seed, progress=bar,

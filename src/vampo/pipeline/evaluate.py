@@ -14,9 +14,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from vampo.envs.protocol import Environment, EvalOutcome, EvalSettings, get_env
 from vampo.envs.tabletop.environment import TabletopEval
-from vampo.train import BOOKKEEPING, RunFolder, read_run
+from vampo.train import BOOKKEEPING, RunFolder, read_run, resolve_device
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +42,9 @@ class EvaluateConfig:
     record: int = 2
     # Seeds the VPM's x_T and the AGM's noise during control (and the random policy, the expert noise).
     policy_seed: int = 0
+    # Where a learned policy runs: "auto" (CUDA when present), "cpu", "cuda" or "cuda:N". The environments stay on
+    # the CPU; observations go to the policy's device and action chunks come back.
+    device: str = "auto"
 
 
 def load_policy(policy: str, vpm: str | None = None) -> Any:
@@ -85,14 +90,17 @@ def evaluate(cfg: EvaluateConfig, out: str | Path, policy: Any = None, encoder: 
     env = environment if environment is not None else get_env(cfg.env.name)
     check_config(cfg, env)
     out = Path(out)
-    with RunFolder(out, STAGE, cfg, resume=resume, exempt=BOOKKEEPING) as run:
+    device = resolve_device(cfg.device)  # a CUDA request on a CPU machine fails here, before the run folder
+    with RunFolder(out, STAGE, cfg, resume=resume, exempt=(*BOOKKEEPING, "device")) as run:
         if run.resumed and (read_run(out) or {}).get("finished") and (out / "results.json").is_file():
             return json.loads((out / "results.json").read_text())
         if cfg.policy in REFERENCE_POLICIES:
             controller: Any = cfg.policy
         else:
-            controller = _policy_factory(policy if policy is not None else load_policy(cfg.policy, cfg.vpm),
-                                         encoder, cfg.policy_seed)  # fmt: skip
+            learned = policy if policy is not None else load_policy(cfg.policy, cfg.vpm)
+            if isinstance(learned, torch.nn.Module):  # any object with predict_actions works; modules move
+                learned = learned.to(device)
+            controller = _policy_factory(learned, encoder, cfg.policy_seed)
         outcome = env.evaluate(cfg.env, controller, seed=cfg.policy_seed, record=cfg.record, progress=progress)
         result = write_results(outcome, cfg, out, run)
         run.finish()

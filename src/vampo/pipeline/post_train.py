@@ -9,7 +9,6 @@ chassis (`vampo.train`, single process or under torchrun). Rank 0 writes the run
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 from dataclasses import dataclass, field
@@ -19,12 +18,13 @@ from typing import Any
 import torch
 from torch import nn
 
+from vampo.models.lora import LoRAConfig, add_lora, lora_parameter_count, merge_lora
 from vampo.models.text import SentenceEmbeddingText, TextEncoder, cond_from_batch
 from vampo.pipeline.report import plot_curve
 from vampo.rl.grpo import GRPO, Batch, ConditionSampler, GRPOConfig, collate
 from vampo.rl.toy import SyntheticLatents, ToySize, toy_policy
-from vampo.train import LoopConfig, RunFolder, Trainer, read_metrics, resolve_device, torch_threads
-from vampo.train.distributed import DistInfo, collective, init_distributed, reduce_float, shutdown_distributed
+from vampo.train import LoopConfig, Trainer, read_metrics
+from vampo.train.stage import stage_run
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +81,9 @@ class PostTrainConfig:
     # Local CLIP text model folder for a CLIP-conditioned VPM whose folder holds no text_encoder/ (a converted
     # VPP checkpoint holds one); MiniLM VPMs read the cache's `lang_emb`.
     clip_path: str | None = None
+    # Low-rank adapters on the UNet's attention projections instead of training all of it (rank 0 = off): the
+    # gradients and AdamW state shrink to the adapters'; the saved VPM has them merged (docs/design.md §11).
+    lora: LoRAConfig = field(default_factory=LoRAConfig)
     toy: ToyConfig = field(default_factory=ToyConfig)
 
 
@@ -169,10 +172,10 @@ def pretrain_toy(
     if cfg.pretrain is None:
         return float("nan")
     trainer = Trainer(cfg.pretrain, policy, desc="toy warm start")
-    g = torch.Generator().manual_seed(seed + 31)  # one stream over all steps (not the per-step generator)
+    g = torch.Generator(device=device).manual_seed(seed + 31)  # one stream over all steps (not the per-step one)
 
     def loss_fn(step: int, _: torch.Generator):
-        idx = torch.randint(len(dataset), (cfg.pretrain.batch_size,), generator=g).tolist()
+        idx = torch.randint(len(dataset), (cfg.pretrain.batch_size,), generator=g, device=device).tolist()
         batch = collate([dataset[i] for i in idx], cond_fn, device)
         return denoising_loss(policy, batch.latents, batch.cond, policy.pre, generator=g), {}, len(idx)
 
@@ -201,62 +204,56 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def post_train(cfg: PostTrainConfig, out: str | Path, resume: bool = False) -> dict[str, Any]:
-    """Run the post-training stage into `out`; returns the summary (rank 0's; other ranks get theirs too)."""
+    """Run the post-training stage into `out`; returns the summary (rank 0's; other ranks get an empty one)."""
     out = Path(out)
     cfg.loop.validate(STAGE)
     cfg.grpo.validate(cfg.loop.batch_size, cfg.loop.grad_accum)
     if cfg.eval_size < 0:
         raise ValueError(f"post-train config key 'eval_size' must be >= 0, got {cfg.eval_size}")
-    info = init_distributed("cuda" if resolve_device(cfg.loop.device).type == "cuda" else "cpu")
-    finished = False
-    try:
-        device = resolve_device(cfg.loop.device, info.local_rank, info.enabled)
-        info = dataclasses.replace(info, device=str(device) if device.type == "cuda" else "cpu")
-        # The run folder first (a wrong --out fails before minutes of loading), agreed by every rank.
-        run = collective(info, lambda: RunFolder(out, STAGE, cfg, resume=resume, main=info.is_main,
-                                                 tensorboard=cfg.loop.tensorboard, wandb=cfg.loop.wandb,
-                                                 exempt=cfg.loop.resume_exempt()))  # fmt: skip
-        with run, torch_threads(cfg.loop.threads):
-            dataset, heldout_set = build_datasets(cfg)
-            policy = build_policy(cfg).to(device)
-            text_encoder = build_text_encoder_for(cfg, policy).to(device)
+    cfg.lora.validate("post-train")
+    if cfg.lora.rank and cfg.policy == "toy":
+        raise ValueError("post-train config key 'lora.rank': LoRA adapts a VPM's UNet; policy=toy has none")
+    with stage_run(out, STAGE, cfg, cfg.loop, resume) as sr:
+        info, device, run = sr.info, sr.device, sr.run
+        dataset, heldout_set = build_datasets(cfg)
+        policy = build_policy(cfg).to(device)
+        if cfg.lora.rank:
+            n = add_lora(policy.unet, cfg.lora, cfg.loop.seed)
+            log.info("LoRA rank %d on %d projections: %d trainable parameters", cfg.lora.rank, n,
+                     lora_parameter_count(policy.unet))  # fmt: skip
+        text_encoder = build_text_encoder_for(cfg, policy).to(device)
 
-            def cond_fn(batch: dict[str, Any]) -> dict[str, torch.Tensor]:
-                return cond_from_batch(batch, text_encoder, device)
+        def cond_fn(batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+            return cond_from_batch(batch, text_encoder, device)
 
-            if cfg.policy == "toy":
-                # Deterministic, so every rank (and a resumed run) rebuilds the same initial = reference policy;
-                # the trainer then broadcasts rank 0's weights and a resume loads the checkpoint over them.
-                pretrain_toy(policy, dataset, cfg.toy, cfg.loop.seed, device, cond_fn)
-            trainer = Trainer(cfg.loop, policy, run=run, info=info, desc="post-train")
-            grpo = GRPO(policy, cfg.grpo, trainer, reward_kwargs=_reward_kwargs(cfg, policy, dataset))
-            heldout = _heldout_batch(heldout_set, cfg.eval_size, cond_fn, device)
-            sampler = ConditionSampler(len(dataset), cfg.loop.batch_size, cfg.loop.seed, info)
+        if cfg.policy == "toy":
+            # Deterministic, so every rank (and a resumed run) rebuilds the same initial = reference policy;
+            # the trainer then broadcasts rank 0's weights and a resume loads the checkpoint over them.
+            pretrain_toy(policy, dataset, cfg.toy, cfg.loop.seed, device, cond_fn)
+        trainer = Trainer(cfg.loop, policy, run=run, info=info, desc="post-train")
+        grpo = GRPO(policy, cfg.grpo, trainer, reward_kwargs=_reward_kwargs(cfg, policy, dataset))
+        heldout = _heldout_batch(heldout_set, cfg.eval_size, cond_fn, device)
+        sampler = ConditionSampler(len(dataset), cfg.loop.batch_size, cfg.loop.seed, info)
 
-            def step_fn(step: int, _: torch.Generator) -> dict[str, Any]:
-                indices = sampler.indices(step)
-                return grpo.iteration(step, collate([dataset[i] for i in indices], cond_fn, device, keys=indices))
+        def step_fn(step: int, _: torch.Generator) -> dict[str, Any]:
+            indices = sampler.indices(step)
+            return grpo.iteration(step, collate([dataset[i] for i in indices], cond_fn, device, keys=indices))
 
-            def eval_fn(step: int) -> dict[str, Any]:
-                return grpo.evaluate(heldout, cfg.eval_seed)
+        def eval_fn(step: int) -> dict[str, Any]:
+            return grpo.evaluate(heldout, cfg.eval_seed)
 
-            trainer.fit(step_fn, eval_fn if heldout is not None else None, resume=resume, stateful=grpo)
-            sync = param_sync_max_diff(trainer.params, info)
-            if info.enabled:
-                run.log(step=trainer.step, param_sync_max_diff=sync, world_size=info.world_size)
-            summary: dict[str, Any] = {}
-            if info.is_main:
-                all_rows = read_metrics(out / "metrics.jsonl") if (out / "metrics.jsonl").exists() else []
-                plot_curve(all_rows, "reward_mean", "reward (mean over samples)", out / "reward.png")
-                plot_curve(all_rows, "heldout_l1", "held-out latent L1", out / "heldout_l1.png")
-                summary = {**summarize(all_rows), "world_size": info.world_size, "param_sync_max_diff": sync}
-                (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-                _save_policy(policy, out / "policy")  # the module holds the EMA weights after fit (when on)
-            run.finish()
-        finished = True
-        return summary
-    finally:
-        shutdown_distributed(barrier=finished)
+        last = trainer.fit(step_fn, eval_fn if heldout is not None else None, resume=resume, stateful=grpo)
+        summary: dict[str, Any] = {}
+        if info.is_main:
+            all_rows = read_metrics(out / "metrics.jsonl") if (out / "metrics.jsonl").exists() else []
+            plot_curve(all_rows, "reward_mean", "reward (mean over samples)", out / "reward.png")
+            plot_curve(all_rows, "heldout_l1", "held-out latent L1", out / "heldout_l1.png")
+            summary = {**summarize(all_rows), "world_size": info.world_size,
+                       "param_sync_max_diff": last.get("param_sync_max_diff", 0.0)}  # fmt: skip
+            (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+            _save_policy(policy, out / "policy")  # the module holds the EMA weights after fit (when on)
+        run.finish()
+    return summary
 
 
 def _reward_kwargs(cfg: PostTrainConfig, policy: nn.Module, dataset: Any) -> dict[str, Any]:
@@ -279,20 +276,10 @@ def _heldout_batch(dataset: Any, n: int, cond_fn: Any, device: torch.device) -> 
     return collate([dataset[i] for i in range(n)], cond_fn, device) if n > 0 else None
 
 
-def param_sync_max_diff(params: list[nn.Parameter], info: DistInfo) -> float:
-    """max |θ_rank − θ_rank0| over ranks and parameters (0 when the ranks stayed in sync)."""
-    if not info.enabled:
-        return 0.0
-    import torch.distributed as dist
-
-    flat = torch.cat([p.detach().reshape(-1) for p in params]).to(info.device)
-    ref = flat.clone()
-    dist.broadcast(ref, src=0)
-    return reduce_float(float((flat - ref).abs().max()), info, "max")
-
-
 def _save_policy(policy: nn.Module, path: Path) -> None:
-    """Final weights: `save_pretrained` for a VPM, else policy.safetensors."""
+    """Final weights: `save_pretrained` for a VPM (LoRA adapters merged into the UNet), else policy.safetensors."""
+    if hasattr(policy, "unet"):
+        merge_lora(policy.unet)
     if hasattr(policy, "save_pretrained"):
         policy.save_pretrained(path)
     else:

@@ -27,7 +27,9 @@ from vampo.models.text import cond_from_batch
 from vampo.models.vae import load_vae, vae_config_of
 from vampo.models.vpm import VideoPredictionModel
 from vampo.pipeline.cache_stage import CacheStageConfig, open_cache
-from vampo.train import LoopConfig, RunFolder, Trainer, resolve_device, sample_indices, torch_threads
+from vampo.rl.rollout import chunked
+from vampo.train import LoopConfig, Trainer, sample_indices
+from vampo.train.stage import stage_run
 
 log = logging.getLogger(__name__)
 
@@ -109,10 +111,12 @@ def heldout_predictions(
     num_steps: int = 0,
     seed: int = 0,
     text_encoder: Any = None,
+    chunk: int | None = None,
 ) -> tuple[dict[str, Tensor], Tensor]:
     """ODE predictions (N, F, C, h, w) of every VPM from the SAME x_T on held-out windows, and the expert clips.
 
-    `num_steps` 0 uses each VPM's own schedule, else a Karras schedule of that many steps over its σ range.
+    `num_steps` 0 uses each VPM's own schedule, else a Karras schedule of that many steps over its σ range;
+    `chunk` bounds the clips per VPM call (None = all N at once; 64 SVD clips in fp32 take ≈ 40 GB).
     """
     if not indices:
         raise ValueError("no held-out windows given")
@@ -127,7 +131,7 @@ def heldout_predictions(
         x_T = sigmas[0] * torch.randn(
             x0.shape, generator=torch.Generator(device=device).manual_seed(seed), device=device
         )
-        preds[name] = sample_with_fixed_noise(vpm, cond, sigmas, x_T).cpu()
+        preds[name] = sample_with_fixed_noise(chunked(vpm, chunk), cond, sigmas, x_T).cpu()
     return preds, batch["latents"].float()
 
 
@@ -138,11 +142,12 @@ def heldout_l1(
     seed: int = 0,
     num_steps: int = 0,
     text_encoder: Any = None,
+    chunk: int | None = None,
 ) -> dict[str, float]:
     """Latent L1 of ODE samples vs the expert clip, and of the copy-first-frame baseline, on held-out windows."""
     if not indices:
         return {}
-    preds, x0 = heldout_predictions({"vpm": vpm}, ds, indices, num_steps, seed, text_encoder)
+    preds, x0 = heldout_predictions({"vpm": vpm}, ds, indices, num_steps, seed, text_encoder, chunk)
     m = latent_metrics(preds, x0)
     return {"heldout_l1": m["vpm"]["l1"], "heldout_l1_copy_first": m["copy_first_frame"]["l1"]}
 
@@ -155,23 +160,25 @@ def pretrain_vpm(cfg: PretrainVPMConfig, out: str | Path, resume: bool = False, 
     if not 0 <= cfg.text_dropout <= 1:
         raise ValueError(f"pretrain-vpm config key 'text_dropout' must be in [0, 1], got {cfg.text_dropout}")
     dataset, train_n, eval_ds, held = open_cache(cfg, "pretrain-vpm", dataset)
-    device = resolve_device(cfg.loop.device)
-    with RunFolder(out, STAGE, cfg, resume=resume, tensorboard=cfg.loop.tensorboard, wandb=cfg.loop.wandb,
-                   exempt=cfg.loop.resume_exempt()) as run, torch_threads(cfg.loop.threads):  # fmt: skip
+    with stage_run(out, STAGE, cfg, cfg.loop, resume) as sr:
+        device = sr.device
+        windows = sr.shard(range(train_n))  # this rank's training windows
         vpm = with_noise_distribution(build_vpm(cfg.init, cfg.vae, cfg.loop.seed), cfg.p_mean, cfg.p_std).to(device)
         text_encoder = vpm.text_encoder_or(cfg.clip_path).to(device)
-        trainer = Trainer(cfg.loop, vpm.unet, run=run, desc="pretrain-vpm")
+        trainer = Trainer(cfg.loop, vpm.unet, run=sr.run, info=sr.info, desc="pretrain-vpm")
 
         def loss_fn(i: int, g: torch.Generator):
-            batch = _batch(dataset, sample_indices(train_n, cfg.loop.batch_size, g))
+            batch = _batch(dataset, [windows[r] for r in sample_indices(len(windows), cfg.loop.batch_size, g)])
             x0 = batch["latents"].to(device)
             cond = drop_text(cond_from_batch(batch, text_encoder, device), cfg.text_dropout, g)
             return denoising_loss(vpm, x0, cond, vpm.pre, generator=g), {}, x0.shape[0]
 
         def evaluate(i: int) -> dict[str, Any]:
-            return heldout_l1(vpm, eval_ds, held, cfg.loop.seed, cfg.eval_steps, text_encoder)
+            # in chunks of the training batch: a batch that trains fits a forward without gradients
+            return heldout_l1(vpm, eval_ds, held, cfg.loop.seed, cfg.eval_steps, text_encoder, cfg.loop.batch_size)
 
         metrics = trainer.fit(trainer.supervised(loss_fn), evaluate if held else None, resume=resume)
-        vpm.save_pretrained(out / "vpm")  # the UNet holds the EMA weights after fit (when on)
-        run.finish()
+        if sr.info.is_main:
+            vpm.save_pretrained(out / "vpm")  # the UNet holds the EMA weights after fit (when on)
+        sr.run.finish()
     return metrics

@@ -24,7 +24,8 @@ from vampo.models.policy import VideoActionPolicy, load_goal_encoder
 from vampo.models.presets import policy_preset
 from vampo.models.vpm import VideoPredictionModel
 from vampo.pipeline.cache_stage import CacheStageConfig, open_cache
-from vampo.train import LoopConfig, RunFolder, Trainer, resolve_device, sample_indices, torch_threads
+from vampo.train import LoopConfig, Trainer, sample_indices
+from vampo.train.stage import stage_run
 
 log = logging.getLogger(__name__)
 
@@ -138,13 +139,19 @@ def extract_features(
 
 
 @torch.no_grad()
-def heldout_action_mse(policy: VideoActionPolicy, dataset: Dataset, indices: list[int], seed: int = 0) -> float:
-    """Mean squared error of sampled action chunks (the AGM's own steps) against the expert chunks."""
+def heldout_action_mse(policy: VideoActionPolicy, dataset: Dataset, indices: list[int], seed: int = 0,
+                       chunk: int | None = None) -> float:  # fmt: skip
+    """Mean squared error of sampled action chunks (the AGM's own steps) against the expert chunks, `chunk`
+    windows per VPM call (None = all at once; 256 windows of VPP's two 256² cameras take ≈ 170 GB)."""
     device = policy._device()
-    first, tokens, goal, actions, proprio = _inputs(policy, [dataset[j] for j in indices], device)
+    step = chunk or len(indices)
     g = torch.Generator(device=device).manual_seed(seed)
-    pred = policy.agm.sample(policy.agm_cond(policy.features(first, tokens, g), goal, proprio), g)  # (B, K, 7)
-    return float(((pred - actions) ** 2).mean())
+    errors = []
+    for i in range(0, len(indices), step):
+        first, tokens, goal, actions, proprio = _inputs(policy, [dataset[j] for j in indices[i : i + step]], device)
+        pred = policy.agm.sample(policy.agm_cond(policy.features(first, tokens, g), goal, proprio), g)  # (b, K, 7)
+        errors.append((pred - actions) ** 2)
+    return float(torch.cat(errors).mean())
 
 
 def proprio_of(dataset: Dataset, indices: list[int]) -> Tensor:
@@ -208,38 +215,43 @@ def train_agm(
     if cfg.window_stride < 1:
         raise ValueError(f"train-agm config key 'window_stride' must be >= 1, got {cfg.window_stride}")
     dataset, train_n, eval_ds, held = open_cache(cfg, "train-agm", dataset)
-    device = resolve_device(cfg.loop.device)
     if cfg.max_windows:
         train_n = min(train_n, cfg.max_windows)
     train_idx = list(range(0, train_n, cfg.window_stride))
     # The run folder before the minutes of feature extraction, not after.
-    with RunFolder(out, STAGE, cfg, resume=resume, tensorboard=cfg.loop.tensorboard, wandb=cfg.loop.wandb,
-                   exempt=cfg.loop.resume_exempt()) as run, torch_threads(cfg.loop.threads):  # fmt: skip
+    with stage_run(out, STAGE, cfg, cfg.loop, resume) as sr:
+        device = sr.device
+        windows = sr.shard(train_idx)  # this rank's windows: its feature cache holds only these
         vpm = VideoPredictionModel.from_pretrained(cfg.vpm).to(device).requires_grad_(False)
         policy = build_policy(cfg, vpm, device)
         heads = _Heads(policy)
         cache = None
         if cfg.feature_cache:
-            cache = extract_features(policy, dataset, train_idx, cfg.loop.batch_size, cfg.loop.seed, progress)
+            cache = extract_features(policy, dataset, windows, cfg.loop.batch_size, cfg.loop.seed,
+                                     progress and sr.info.is_main)  # fmt: skip
         if policy.uses_proprio and cfg.init is None:  # a fresh head standardises proprioception by its own data
-            policy.agm.set_proprio_stats(cache.proprio if cache is not None else proprio_of(dataset, train_idx))
-        trainer = Trainer(cfg.loop, heads, policy.trainable_parameters(), run=run, desc="train-agm")
+            # all training windows (not this rank's share), so the statistics do not depend on the world size
+            own = cache is not None and len(windows) == len(train_idx)
+            policy.agm.set_proprio_stats(cache.proprio if own else proprio_of(dataset, train_idx))
+        trainer = Trainer(cfg.loop, heads, policy.trainable_parameters(), run=sr.run, info=sr.info, desc="train-agm")
 
         def loss_fn(i: int, g: torch.Generator):
-            rows = sample_indices(len(train_idx), cfg.loop.batch_size, g)
+            rows = sample_indices(len(windows), cfg.loop.batch_size, g)
             if cache is not None:
                 j = torch.tensor(rows)
                 feats = cache.tokens[j].to(device).float()  # (b, F, T, C)
                 goal, actions = cache.goal[j].to(device), cache.actions[j].to(device)
                 proprio = None if cache.proprio is None else cache.proprio[j]
                 return policy.agm.loss(actions, policy.agm_cond(feats, goal, proprio), g), {}, actions.shape[0]
-            first, tokens, goal, actions, proprio = _inputs(policy, [dataset[train_idx[r]] for r in rows], device)
+            first, tokens, goal, actions, proprio = _inputs(policy, [dataset[windows[r]] for r in rows], device)
             return policy.loss(first, tokens, goal, actions, g, proprio=proprio), {}, actions.shape[0]
 
         def evaluate(i: int) -> dict[str, float]:
-            return {"heldout_action_mse": heldout_action_mse(policy, eval_ds, held, cfg.loop.seed)}
+            mse = heldout_action_mse(policy, eval_ds, held, cfg.loop.seed, cfg.loop.batch_size)  # chunks of a batch
+            return {"heldout_action_mse": mse}
 
         metrics = trainer.fit(trainer.supervised(loss_fn), evaluate if held else None, resume=resume)
-        policy.save_pretrained(out / "policy", save_vpm=cfg.save_vpm)  # the heads hold the EMA after fit (when on)
-        run.finish()
+        if sr.info.is_main:
+            policy.save_pretrained(out / "policy", save_vpm=cfg.save_vpm)  # the heads hold the EMA (when on)
+        sr.run.finish()
     return metrics

@@ -17,7 +17,8 @@ from torch.utils.data import Dataset
 
 from vampo.models.presets import vpm_preset
 from vampo.models.vae import build_vae, frames_to_tensor
-from vampo.train import LoopConfig, RunFolder, Trainer, resolve_device, sample_indices, torch_threads
+from vampo.train import LoopConfig, Trainer, sample_indices
+from vampo.train.stage import stage_run
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +61,6 @@ def train_vae(cfg: TrainVAEConfig, out: str | Path, resume: bool = False, datase
     cfg.loop.validate(STAGE)
     if not cfg.cameras:
         raise ValueError("train-vae config key 'cameras' is empty: give rgb_static and/or rgb_gripper")
-    device = resolve_device(cfg.loop.device)
     if dataset is None:
         if not cfg.data:
             raise ValueError("train-vae config key 'data' is empty: give a CALVIN-layout split folder")
@@ -70,15 +70,16 @@ def train_vae(cfg: TrainVAEConfig, out: str | Path, resume: bool = False, datase
     vcfg = vpm_preset(cfg.model).vae
     n = len(dataset)
     per = max(1, cfg.loop.batch_size // len(cfg.cameras))
-    with RunFolder(out, STAGE, cfg, resume=resume, tensorboard=cfg.loop.tensorboard, wandb=cfg.loop.wandb,
-                   exempt=cfg.loop.resume_exempt()) as run, torch_threads(cfg.loop.threads):  # fmt: skip
+    with stage_run(out, STAGE, cfg, cfg.loop, resume) as sr:
+        device, frames = sr.device, sr.shard(range(n))  # this rank's frames
         with torch.random.fork_rng():
             torch.manual_seed(cfg.loop.seed)
             vae = build_vae(vcfg).to(device)
-        trainer = Trainer(cfg.loop, vae, run=run, desc="train-vae")
+        trainer = Trainer(cfg.loop, vae, run=sr.run, info=sr.info, desc="train-vae")
 
         def loss_fn(i: int, g: torch.Generator):
-            x = _frames(dataset, sample_indices(n, per, g), cfg.cameras, vcfg.sample_size).to(device)
+            x = _frames(dataset, [frames[r] for r in sample_indices(len(frames), per, g)], cfg.cameras,
+                        vcfg.sample_size).to(device)  # fmt: skip
             post = vae.encode(x).latent_dist
             z = post.mean + post.std * torch.randn(post.mean.shape, generator=g, device=device)
             rec = vae.decode(z).sample
@@ -95,7 +96,8 @@ def train_vae(cfg: TrainVAEConfig, out: str | Path, resume: bool = False, datase
                             .latent_dist.mode() for j in range(0, len(idx), 32)])  # fmt: skip
             scale = float(1 / zs.std())
         vae.register_to_config(scaling_factor=scale)
-        vae.save_pretrained(str(out / "vae"), safe_serialization=True)
+        if sr.info.is_main:
+            vae.save_pretrained(str(out / "vae"), safe_serialization=True)
         metrics["scaling_factor"] = scale
-        run.finish()
+        sr.run.finish()
     return metrics

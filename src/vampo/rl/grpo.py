@@ -28,7 +28,7 @@ from vampo.diffusion import hybrid_sample, karras_sigmas
 from vampo.rewards import get_reward, latent_consistency
 from vampo.rl.advantages import PerConditionStatTracker, group_advantages, zero_std_fraction
 from vampo.rl.losses import gaussian_mean_kl, grpo_loss, loss_stats
-from vampo.rl.rollout import Rollout, expand_cond, initial_noise, resolve_stochastic_steps, rollout
+from vampo.rl.rollout import Rollout, chunked, expand_cond, initial_noise, resolve_stochastic_steps, rollout
 from vampo.rl.update import evaluate_step, sample_index, step_mean
 from vampo.train.distributed import DistInfo, all_gather_cat, rank_seed, reduce_float
 from vampo.train.loop import Trainer
@@ -75,6 +75,9 @@ class GRPOConfig:
     num_minibatches: int = 1
     # β of the KL penalty to the frozen initial policy (reference: 0, no KL term).
     kl_coef: float = 0.0
+    # Clips per denoiser call in the rollout's deterministic ODE tail and in the held-out evaluation (0 = all at
+    # once). Memory only: the stochastic steps keep the update's shapes (first ratio exactly 1) whatever it is.
+    tail_chunk: int = 0
     # DDPO tracker: rewards kept per condition, and how many before its own statistics are used.
     ddpo_buffer_size: int = 32
     ddpo_min_count: int = 4
@@ -100,6 +103,8 @@ class GRPOConfig:
             raise bad("grpo.clip_range", f"must be in (0, 1), got {self.clip_range}")
         if self.kl_coef < 0:
             raise bad("grpo.kl_coef", f"must be >= 0, got {self.kl_coef}")
+        if self.tail_chunk < 0:
+            raise bad("grpo.tail_chunk", f"must be >= 0 (0 = all at once), got {self.tail_chunk}")
         if self.num_steps < 2:  # the step into σ = 0 is deterministic: one step would leave nothing to train
             raise bad("grpo.num_steps", f"must be >= 2, got {self.num_steps}")
         if not 0 < self.sigma_min < self.sigma_max:
@@ -210,7 +215,7 @@ class GRPO:
             with self.trainer.autocast():
                 return rollout(self.policy, x_init, self.sigmas, batch.cond, cfg.group_size, self.k, gen,
                                share_first_step=cfg.share_first_step, eta=cfg.eta, chunk=b // self._micro_batches,
-                               callback=self.callback)  # fmt: skip
+                               callback=self.callback, tail_chunk=cfg.tail_chunk or None)  # fmt: skip
         finally:
             self.policy.train(was_training)
 
@@ -349,7 +354,8 @@ class GRPO:
         was = self.policy.training
         self.policy.eval()
         with self.trainer.autocast():
-            pred = hybrid_sample(self.policy, x_init, self.sigmas, batch.cond, self.k, generator=gen).sample
+            den = chunked(self.policy, self.cfg.tail_chunk or None)
+            pred = hybrid_sample(den, x_init, self.sigmas, batch.cond, self.k, generator=gen).sample
         self.policy.train(was)
         pred = pred.float()
         l1 = (pred - batch.latents).abs().flatten(1).mean(dim=1)

@@ -127,12 +127,15 @@ def rollout(
     eta: float = 1.0,
     chunk: int | None = None,
     callback: Callable[[StepInfo], None] | None = None,
+    tail_chunk: int | None = None,
 ) -> Rollout:
     """Roll out G members per condition from the shared x_init (B, ...) with k stochastic steps → `Rollout`.
 
     `chunk` is the number of conditions per denoiser call in the stochastic steps (× G when per-sample); the
     update evaluates with the same shapes, so its first-epoch ratio is exactly 1. `callback` sees every step
     (at the shared first step the batch is the B conditions, which is where first-step features are taken).
+    `tail_chunk` bounds the samples per denoiser call in the deterministic ODE tail (B·G clips otherwise: 1024
+    frames at the paper's B = G = 8); it is under inference mode and changes no log-prob.
     """
     check_sigmas(sigmas)
     n = len(sigmas) - 1
@@ -183,7 +186,7 @@ def rollout(
             x = x_next
     if k < n:
         with torch.inference_mode():
-            x = euler_sample(denoiser, x, sigmas[k:], cond_g, callback=callback, step_offset=k)
+            x = euler_sample(chunked(denoiser, tail_chunk), x, sigmas[k:], cond_g, callback=callback, step_offset=k)
         x = x.clone()  # a normal tensor again (inference tensors cannot enter autograd later)
     return Rollout(
         sample=x,

@@ -25,6 +25,9 @@ class LoopConfig:
     # Micro-batches whose gradients are summed into one optimizer step (global batch = batch_size × grad_accum ×
     # ranks): how a small GPU reaches a large batch. GRPO splits each minibatch of conditions into this many.
     grad_accum: int = 1
+    # "adamw" (torch), or "adamw8bit" (bitsandbytes: block-wise 8-bit moments, 6 bytes per parameter less; the
+    # state of 1.5 B parameters drops from 12.2 to 3.0 GB).
+    optimizer: Literal["adamw", "adamw8bit"] = "adamw"
     # AdamW: learning rate (paper: 1e-4 fine-tuning, 1e-6 post-training), decoupled weight decay, betas, eps.
     lr: float = 1e-4
     weight_decay: float = 0.0
@@ -61,6 +64,9 @@ class LoopConfig:
     wandb: Literal["off", "online", "offline"] = "off"
     # A progress bar on the main process.
     progress: bool = True
+    # Under torchrun: seconds any collective may wait (ranks wait while rank 0 alone writes a multi-GB checkpoint
+    # or evaluates; torch's default of 10 minutes is too short at SVD scale).
+    dist_timeout_s: float = 3600.0
 
     def validate(self, stage: str = "train") -> None:
         """Raise naming the `loop.*` key whose value cannot work, before any work starts."""
@@ -88,10 +94,14 @@ class LoopConfig:
             raise bad("ema_decay", "must be in [0, 1) (0 = off)")
         if self.lr_schedule not in ("constant", "cosine"):
             raise bad("lr_schedule", "must be 'constant' or 'cosine'")
+        if self.optimizer not in ("adamw", "adamw8bit"):
+            raise bad("optimizer", "must be 'adamw' or 'adamw8bit'")
         if self.mixed_precision not in ("no", "bf16", "fp16"):
             raise bad("mixed_precision", "must be 'no', 'bf16' or 'fp16'")
         if self.wandb not in ("off", "online", "offline"):
             raise bad("wandb", "must be 'off', 'online' or 'offline'")
+        if not self.dist_timeout_s > 0:
+            raise bad("dist_timeout_s", "must be positive")
         if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
             raise bad("device", "must be 'auto', 'cpu', 'cuda' or 'cuda:N'")
 
@@ -105,7 +115,7 @@ class LoopConfig:
 
 # Knobs that change what is logged or how fast, never what is trained: a resume or a demo re-run may change them.
 BOOKKEEPING = ("log_every", "eval_every", "checkpoint_every", "keep_checkpoints", "tensorboard", "wandb",
-               "progress", "threads")  # fmt: skip
+               "progress", "threads", "dist_timeout_s")  # fmt: skip
 
 
 def learning_rate(loop: LoopConfig, step: int) -> float:

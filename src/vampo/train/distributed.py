@@ -1,16 +1,18 @@
 """torch.distributed plumbing of the training chassis: process group, rank-dependent seeds, reductions, gradient sync.
 
-Gradients are averaged with one flat all-reduce per optimizer step (what DDP does, without its per-forward
-hooks), so any number of forward/backward calls per step works, including the group-shared first step and
-several stochastic steps. Launch with `torchrun --nproc_per_node N -m vampo post-train ...`: gloo on CPU, NCCL
-on GPUs.
+Gradients are averaged once per optimizer step, after all of its backward passes (what DDP does, without its
+per-forward hooks), so any number of forward/backward calls per step works, including the group-shared first step
+and several stochastic steps. The all-reduce runs over buckets of `BUCKET_BYTES` and writes back into `p.grad` in
+place: the extra memory is one bucket, not a flat copy of every gradient (1.5 B parameters: 25 MB, not 12 GB).
+Launch any training stage with `torchrun --nproc_per_node N -m vampo STAGE ...`: gloo on CPU, NCCL on GPUs.
 """
 
 from __future__ import annotations
 
+import datetime
 import logging
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TypeVar
 
@@ -21,6 +23,9 @@ from torch import Tensor, nn
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
+
+# Gradient bytes all-reduced per collective (DDP's default bucket size).
+BUCKET_BYTES = 25 * 2**20
 
 
 @dataclass(frozen=True)
@@ -41,8 +46,12 @@ class DistInfo:
         return self.world_size > 1
 
 
-def init_distributed(device: str = "cpu") -> DistInfo:
-    """Join the torchrun job when WORLD_SIZE > 1 (gloo on CPU, NCCL on CUDA); a single process otherwise."""
+def init_distributed(device: str = "cpu", timeout_s: float = 3600.0) -> DistInfo:
+    """Join the torchrun job when WORLD_SIZE > 1 (gloo on CPU, NCCL on CUDA); a single process otherwise.
+
+    `timeout_s` bounds every collective: the other ranks wait that long while rank 0 alone writes a checkpoint
+    (17 GB at SVD scale) or evaluates; torch's default is 10 minutes.
+    """
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return DistInfo()
@@ -51,7 +60,7 @@ def init_distributed(device: str = "cpu") -> DistInfo:
         backend = "nccl" if device.startswith("cuda") else "gloo"
         if backend == "nccl":
             torch.cuda.set_device(local)
-        dist.init_process_group(backend=backend)
+        dist.init_process_group(backend=backend, timeout=datetime.timedelta(seconds=timeout_s))
         log.info("joined process group: rank %d of %d (%s)", rank, world, backend)
     coll_device = f"cuda:{local}" if device.startswith("cuda") else "cpu"
     return DistInfo(rank=rank, world_size=world, local_rank=local, device=coll_device)
@@ -114,18 +123,40 @@ def all_gather_cat(t: Tensor, info: DistInfo) -> Tensor:
     return torch.cat(parts).to(t.device)
 
 
-def average_gradients(params: list[nn.Parameter], info: DistInfo) -> None:
-    """Mean of the gradients over ranks, one flat all-reduce (parameters without a gradient count as zero)."""
+def average_gradients(params: Sequence[nn.Parameter], info: DistInfo, bucket_bytes: int = BUCKET_BYTES) -> None:
+    """Mean of the gradients over ranks, in place in each `p.grad` (a missing gradient counts as zero)."""
     if not info.enabled:
         return
-    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
-    flat = torch.cat([g.reshape(-1) for g in grads])
+    bucket: list[Tensor] = []
+    size = 0
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+        if bucket and (p.grad.dtype != bucket[0].dtype or p.grad.device != bucket[0].device):
+            _reduce_bucket(bucket, info)
+            bucket, size = [], 0
+        bucket.append(p.grad)
+        size += p.grad.numel() * p.grad.element_size()
+        if size >= bucket_bytes:
+            _reduce_bucket(bucket, info)
+            bucket, size = [], 0
+    if bucket:
+        _reduce_bucket(bucket, info)
+
+
+def _reduce_bucket(grads: list[Tensor], info: DistInfo) -> None:
+    """All-reduce a bucket of gradients and write the mean back into each tensor."""
+    if len(grads) == 1 and grads[0].is_contiguous() and str(grads[0].device) == str(torch.device(info.device)):
+        dist.all_reduce(grads[0], op=dist.ReduceOp.SUM)  # a tensor of a bucket's size: reduced where it lies
+        grads[0].div_(info.world_size)
+        return
+    flat = torch.cat([g.reshape(-1) for g in grads]).to(info.device)
     dist.all_reduce(flat, op=dist.ReduceOp.SUM)
     flat /= info.world_size
     off = 0
-    for p, g in zip(params, grads, strict=True):
+    for g in grads:
         n = g.numel()
-        p.grad = flat[off : off + n].view_as(p).clone()
+        g.copy_(flat[off : off + n].view_as(g))
         off += n
 
 
@@ -136,3 +167,16 @@ def broadcast_parameters(module: nn.Module, info: DistInfo) -> None:
     with torch.no_grad():
         for t in list(module.parameters()) + list(module.buffers()):
             dist.broadcast(t.data, src=0)
+
+
+def param_sync_max_diff(params: Sequence[nn.Parameter], info: DistInfo) -> float:
+    """max |θ_rank − θ_rank0| over ranks and parameters (0 when the ranks stayed in sync)."""
+    if not info.enabled:
+        return 0.0
+    worst = 0.0
+    for p in params:  # one parameter at a time: no flat copy of the model
+        t = p.detach().to(info.device)
+        ref = t.clone()
+        dist.broadcast(ref, src=0)
+        worst = max(worst, float((t - ref).abs().max()) if t.numel() else 0.0)
+    return reduce_float(worst, info, "max")

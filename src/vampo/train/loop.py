@@ -28,7 +28,14 @@ from tqdm.auto import tqdm
 
 from vampo.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from vampo.train.config import LoopConfig, learning_rate
-from vampo.train.distributed import DistInfo, average_gradients, broadcast_parameters, reduce_float
+from vampo.train.distributed import (
+    DistInfo,
+    all_gather_cat,
+    average_gradients,
+    broadcast_parameters,
+    param_sync_max_diff,
+    reduce_float,
+)
 from vampo.train.ema import EMA, param_names
 from vampo.train.run_folder import RunFolder
 
@@ -68,10 +75,15 @@ def torch_threads(n: int) -> Iterator[None]:
 
 
 def enable_gradient_checkpointing(module: nn.Module) -> None:
-    """diffusers' gradient checkpointing on the module, or on the first submodule that offers it."""
+    """diffusers' gradient checkpointing on the first (sub)module that offers it, and on the temporal transformer
+    blocks diffusers leaves out (docs/design.md §11). Active in eval mode too: diffusers ≥ 0.32 checks
+    `torch.is_grad_enabled()`, not `self.training`, so GRPO's update (dropout off) still recomputes."""
+    from vampo.models.grad_checkpoint import checkpoint_temporal_blocks
+
     for m in module.modules():
         if hasattr(m, "enable_gradient_checkpointing"):
             m.enable_gradient_checkpointing()
+            checkpoint_temporal_blocks(module)
             return
     raise ValueError("loop.gradient_checkpointing: the model has no enable_gradient_checkpointing()")
 
@@ -98,8 +110,7 @@ class Trainer:
         if loop.gradient_checkpointing:
             enable_gradient_checkpointing(module)
         broadcast_parameters(module, self.info)  # every rank starts from rank 0's weights
-        self.opt = torch.optim.AdamW(self.params, lr=loop.lr, betas=tuple(loop.adam_betas), eps=loop.adam_eps,
-                                     weight_decay=loop.weight_decay)  # fmt: skip
+        self.opt = build_optimizer(loop, self.params)
         fp16 = loop.mixed_precision == "fp16"
         self.scaler = torch.amp.GradScaler(self.device.type) if fp16 else None
         self.ema = EMA(param_names(module, self.params), self.params, loop.ema_decay) if loop.ema_decay > 0 else None
@@ -169,7 +180,10 @@ class Trainer:
                 items += n
                 if math.isfinite(value):  # a non-finite micro-batch poisons the step: no backward, the update skips
                     self.backward(loss / self.loop.grad_accum)
-            return {"loss": total, **self.optimizer_step(total), **metrics, "items": items}
+            out = {"loss": total, **self.optimizer_step(total), **metrics, "items": items}
+            if self.info.enabled:  # each rank's own loss: ranks that drew the same data and noise would agree
+                out["rank_loss"] = all_gather_cat(torch.tensor([total], dtype=torch.float64), self.info).tolist()
+            return out
 
         return step_fn
 
@@ -230,6 +244,11 @@ class Trainer:
         if self.ema is not None:  # the stage saves what the module holds: the EMA (the checkpoint keeps both)
             self.ema.swap()
         self.module.eval()
+        if self.info.enabled:  # the proof that the ranks trained one model
+            diff = param_sync_max_diff(self.params, self.info)
+            sync = {"world_size": self.info.world_size, "param_sync_max_diff": diff}
+            self._log(self.step, sync)
+            last = {**last, **sync}
         return last
 
     def _evaluate(self, eval_fn: Callable[[int], dict[str, Any]], step: int) -> dict[str, Any]:
@@ -295,24 +314,35 @@ class Trainer:
         return self.step
 
 
+def _flatten(prefix: str, st: dict[str, Any], tensors: dict[str, Tensor], scalars: dict[str, Any]) -> None:
+    for k, v in st.items():
+        key = f"{prefix}.{k}"
+        if isinstance(v, dict):  # bitsandbytes nests its quantisation state one level down
+            _flatten(key, v, tensors, scalars)
+        elif isinstance(v, Tensor):
+            tensors[key] = v
+        else:
+            scalars[key] = v
+
+
 def _optimizer_split(opt: torch.optim.Optimizer) -> tuple[dict[str, Tensor], dict[str, Any]]:
     """An optimizer state dict as (tensors, JSON): safetensors for the moments, JSON for the rest (no pickle)."""
     sd = opt.state_dict()
-    tensors, scalars = {}, {}
+    tensors: dict[str, Tensor] = {}
+    scalars: dict[str, Any] = {}
     for pid, st in sd["state"].items():
-        for k, v in st.items():
-            if isinstance(v, Tensor):
-                tensors[f"{pid}.{k}"] = v
-            else:
-                scalars[f"{pid}.{k}"] = v
+        _flatten(str(pid), st, tensors, scalars)
     return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
 
 
 def _optimizer_load(opt: torch.optim.Optimizer, tensors: dict[str, Tensor], meta: dict[str, Any], source: str) -> None:
     per: dict[int, dict[str, Any]] = {}
     for key, v in list(tensors.items()) + list(meta["scalars"].items()):
-        pid, name = key.split(".", 1)
-        per.setdefault(int(pid), {})[name] = v
+        pid, *path = key.split(".")
+        node = per.setdefault(int(pid), {})
+        for part in path[:-1]:
+            node = node.setdefault(part, {})
+        node[path[-1]] = v
     for st in per.values():  # Adam keeps `step` on the CPU
         if isinstance(st.get("step"), Tensor):
             st["step"] = st["step"].cpu()
@@ -320,3 +350,16 @@ def _optimizer_load(opt: torch.optim.Optimizer, tensors: dict[str, Tensor], meta
     if sum(len(g["params"]) for g in groups) != sum(len(g["params"]) for g in opt.param_groups):
         raise ValueError(f"{source}: the optimizer state is for another set of trainable parameters")
     opt.load_state_dict({"state": per, "param_groups": groups})
+
+
+def build_optimizer(loop: LoopConfig, params: Sequence[nn.Parameter]) -> torch.optim.Optimizer:
+    """AdamW of `loop` (`loop.optimizer`: torch's, or bitsandbytes' 8-bit AdamW — moments in 2 bytes, not 8)."""
+    kwargs = dict(lr=loop.lr, betas=tuple(loop.adam_betas), eps=loop.adam_eps, weight_decay=loop.weight_decay)
+    if loop.optimizer == "adamw8bit":
+        try:
+            import bitsandbytes as bnb
+        except ImportError as e:
+            raise ValueError("loop.optimizer=adamw8bit needs bitsandbytes: pip install 'vampo[gpu]' "
+                             "(or pip install bitsandbytes)") from e  # fmt: skip
+        return bnb.optim.AdamW8bit(params, **kwargs)
+    return torch.optim.AdamW(params, **kwargs)
