@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from calvin_fixtures import fake_episode
-from vampo.data.calvin import CalvinWindows, CalvinWriter, frame_path, load_annotations, load_episodes
+from vampo.data.calvin import FRAME_SPEC, CalvinWindows, CalvinWriter, frame_path, load_annotations, load_episodes
 from vampo.data.check import DataCheckError, check_split
 from vampo.envs.tabletop.env import TabletopVecEnv
 from vampo.envs.tabletop.generate import TabletopGenerate, generate_split
@@ -83,6 +83,17 @@ def test_check_summary(split):
     s = check_split(d)
     assert (s["episodes"], s["frames"], s["annotations"], s["tasks"]) == (2, 21, 3, 3)
     assert s["rgb_static"] == [64, 64, 3] and s["emb_dim"] == 384
+    assert set(s["frame_keys"]) == set(FRAME_SPEC) and s["frame_keys"]["robot_obs"][0] == [15]
+
+
+def test_check_names_a_frame_whose_keys_differ(split):
+    d, _ = split
+    _rewrite(frame_path(d, 9), rgb_tactile=np.zeros((160, 120, 6), np.uint8))  # a key the other frames lack
+    with pytest.raises(DataCheckError, match=r"episode_0000009\.npz: keys \['rgb_tactile'\] differ"):
+        check_split(d)
+    _rewrite(frame_path(d, 9), actions=np.zeros(7, np.float16))  # another dtype than the first frame's
+    with pytest.raises(DataCheckError, match=r"episode_0000009\.npz: keys \['actions', 'rgb_tactile'\] differ"):
+        check_split(d)
 
 
 def test_check_accepts_calvin_frame_sizes(tmp_path):

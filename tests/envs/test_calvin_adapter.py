@@ -1,4 +1,4 @@
-"""The real-CALVIN adapter against a fake calvin_env (CALVIN itself is not installed here)."""
+"""The real-CALVIN adapter against a fake calvin_env, without CALVIN (tests/envs/test_calvin_real.py: the real one)."""
 
 import json
 import sys
@@ -222,43 +222,59 @@ def test_evaluate_calvin_instructs_the_policy_with_calvins_sentences(tmp_path):
     assert set(enc.seen) == set(ann.values())
 
 
-def test_calvin_has_no_experts_and_no_data_generation(tmp_path):
-    cfg = EvaluateConfig(policy="expert", env=CalvinEval(num_chains=1))
-    with pytest.raises(ValueError, match="no scripted experts"):
-        evaluate(cfg, tmp_path / "e", progress=False, environment=Calvin(_env(1), [_seq(["move_slider_left"])]))
-    from vampo.cli import main
-
-    assert main(["data", "generate", "--env", "calvin", "--out", str(tmp_path / "d")]) == 2
+def _hide_calvin(monkeypatch):
+    for mod in ("calvin_env", "calvin_env.envs", "calvin_env.envs.play_table_env", "calvin_agent",
+                "calvin_agent.evaluation", "calvin_agent.evaluation.multistep_sequences"):  # fmt: skip
+        monkeypatch.setitem(sys.modules, mod, None)  # None in sys.modules makes `import` fail
 
 
 def test_missing_calvin_gives_the_install_instructions(monkeypatch, tmp_path):
-    for mod in ("calvin_env", "calvin_env.envs", "calvin_env.envs.play_table_env", "calvin_agent"):
-        monkeypatch.setitem(sys.modules, mod, None)  # None in sys.modules makes `import` fail
-    with pytest.raises(ImportError, match="pip install -e calvin_env") as e:
+    _hide_calvin(monkeypatch)
+    with pytest.raises(ImportError, match=r"pip install --no-deps -e PATH/TO/calvin_env") as e:
         make_calvin_env(tmp_path, 1)
-    assert "calvin_models" in str(e.value) and "task_D_D" in str(e.value)
-    with pytest.raises(ImportError, match="pip install -e calvin_models"):
-        calvin_sequences(10)
+    msg = str(e.value)
+    assert "pip install -e '.[calvin]'" in msg and "calvin_env.pth" in msg and "docs/calvin.md" in msg
+    from vampo.cli import main
+
+    # the CLI prints the message (exit 2, no traceback) for evaluation and for data generation
+    assert main(["evaluate", "--env", "calvin", "--out", str(tmp_path / "e"), "policy=random"]) == 2
+    assert main(["data", "generate", "--env", "calvin", "--out", str(tmp_path / "d")]) == 2
+    assert not (tmp_path / "e").exists() and not (tmp_path / "d" / "training").exists()
 
 
-def test_make_calvin_env_mirrors_calvins_get_env(monkeypatch, tmp_path):
-    calls = []
+def test_without_calvin_agent_the_sequences_are_vampos(monkeypatch):
+    _hide_calvin(monkeypatch)
+    from vampo.envs.calvin.adapter import sequence_source
 
-    def get_env(dataset_path, obs_space=None, show_gui=True, **kwargs):
-        calls.append((dataset_path, show_gui))
-        return FakeCalvinEnv()
+    out = calvin_sequences(3)
+    assert sequence_source() == "vampo" and len(out) == 3 and all(len(c) == 5 for _, _, c in out)
+    assert out[0][1]["robot_obs"].shape == (15,) and out[0][1]["scene_obs"].shape == (24,)
+    full = calvin_sequences(1000)
+    assert [c for _, _, c in out] == [c for _, _, c in full[:3]]  # n chains: the first n of CALVIN's 1000
+    assert out[0][2][0] == "rotate_blue_block_right"  # CALVIN's first evaluation chain
+    long = calvin_sequences(4, chain_len=10, seed=2)
+    assert all(len(c) == 10 for _, _, c in long)
+    assert [c for _, _, c in long] == [c for _, _, c in calvin_sequences(4, chain_len=10, seed=2)]
+    picked = calvin_sequences(5, seed=7)  # another seed: 5 of the 1000 at random
+    assert all(c in [f for _, _, f in full] for _, _, c in picked)
 
-    fake = types.ModuleType("calvin_env.envs.play_table_env")
-    fake.get_env = get_env
-    monkeypatch.setitem(sys.modules, "calvin_env.envs.play_table_env", fake)
-    oracle = CalvinOracle(FakeTasks())
+
+def test_dataset_env_config_keeps_static_and_gripper_cameras(tmp_path):
+    pytest.importorskip("omegaconf")
+    from vampo.envs.calvin.sim import dataset_env_config
+
     with pytest.raises(FileNotFoundError, match="merged_config.yaml"):
-        make_calvin_env(tmp_path, 2, oracle=oracle)
+        dataset_env_config(tmp_path / "validation")
     (tmp_path / "validation" / ".hydra").mkdir(parents=True)
-    (tmp_path / "validation" / ".hydra" / "merged_config.yaml").write_text("env: {}\n")
-    env = make_calvin_env(tmp_path, 2, oracle=oracle)
-    assert env.num_envs == 2 and env.oracle is oracle
-    assert calls == [(tmp_path / "validation", False)] * 2
+    (tmp_path / "validation" / ".hydra" / "merged_config.yaml").write_text(
+        "cameras: {static: {width: 200}, gripper: {width: 84}, tactile: {width: 120}}\n"
+        "env: {cameras: '${cameras}', use_egl: true}\n"
+    )
+    env = dataset_env_config(tmp_path / "validation", use_egl=False)
+    assert set(env.cameras) == {"static", "gripper"} and env.use_egl is False  # tactile needs tacto: dropped
+    (tmp_path / "validation" / ".hydra" / "merged_config.yaml").write_text("cameras: {}\n")
+    with pytest.raises(ValueError, match="no 'env' section"):
+        dataset_env_config(tmp_path / "validation")
 
 
 def test_calvin_sequences_uses_calvins_list_and_initial_states(monkeypatch):
@@ -279,4 +295,14 @@ def test_calvin_sequences_uses_calvins_list_and_initial_states(monkeypatch):
     other = calvin_sequences(4, seed=3)
     assert len(other) == 4 and len(other[0][2]) == 5
     with pytest.raises(ValueError, match="chain_len"):
-        calvin_sequences(4, chain_len=10)
+        calvin_sequences(4, chain_len=11)
+
+
+def test_start_observations_reuse_batch_envs():
+    ann = {"move_slider_left": "push the door left", "move_slider_right": "push the door right"}
+    seqs = [_seq(["move_slider_left"], slider=0.1 * i) for i in range(3)]
+    env = _env(2)
+    obs, texts = Calvin(env, seqs, ann).start_observations(CalvinEval(num_chains=3, batch=2), 3)
+    assert obs["rgb_static"].shape == (3, 200, 200, 3) and obs["scene_obs"].shape == (3, 24)
+    np.testing.assert_allclose(obs["scene_obs"][:, 0], [0.0, 0.1, 0.2], atol=1e-6)  # each chain's own start
+    assert texts == ["push the door left"] * 3 and [e.resets for e in env.envs] == [2, 1]

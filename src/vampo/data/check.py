@@ -86,6 +86,7 @@ def check_split(path: str | Path, every: int = 1) -> dict[str, Any]:
         j = overlap[0]
         raise DataCheckError(f"{ep_path}: episodes {s[j].tolist()} and {s[j + 1].tolist()} overlap")
     sizes: dict[str, tuple[int, ...]] = {}
+    layout: dict[str, list] | None = None  # every key of the first frame: [shape, dtype]; the others must match
     frames = 0
     for a, b in eps:
         ids = range(int(a), int(b) + 1)
@@ -93,7 +94,14 @@ def check_split(path: str | Path, every: int = 1) -> dict[str, Any]:
             ids = sorted(set(range(int(a), int(b) + 1, every)) | {int(a), int(b)})
         for f in ids:
             p = frame_path(split, f)
-            _check_frame(p, _frame(p), sizes)
+            arrs = _frame(p)
+            _check_frame(p, arrs, sizes)
+            keys = {k: [list(v.shape), str(v.dtype)] for k, v in sorted(arrs.items())}
+            if layout is None:
+                layout = keys
+            elif keys != layout:
+                diff = sorted(k for k in set(keys) | set(layout) if keys.get(k) != layout.get(k))
+                raise DataCheckError(f"{p}: keys {diff} differ from the split's first frame ({layout})")
         frames += int(b - a + 1)
     lang_path = split / LANG_DIR / LANG_FILE
     if not lang_path.is_file():
@@ -123,4 +131,5 @@ def check_split(path: str | Path, every: int = 1) -> dict[str, Any]:
         "rgb_static": [*sizes.get("static", ()), 3],
         "rgb_gripper": [*sizes.get("gripper", ()), 3],
         "emb_dim": int(lang["emb"].shape[1]) if n else 0,
+        "frame_keys": layout,
     }

@@ -1,4 +1,4 @@
-"""Real CALVIN (github.com/mees/calvin) behind our protocol: the adapter and the plug-in (docs/benchmark.md)."""
+"""Real CALVIN (mees/calvin_env) behind our protocol: adapter, simulator, experts, data, plug-in (docs/calvin.md)."""
 
 from vampo.envs.calvin.adapter import (
     CALVIN_INSTALL_HELP,
