@@ -7,32 +7,16 @@ from dataclasses import replace
 import pytest
 import torch
 from safetensors.torch import load_file
+from tiny_stage import vpm_and_cache
 
-from vampo.data.latents import encode_windows
-from vampo.models import VideoActionPolicy, VideoPredictionModel
-from vampo.models.presets import TINY_POLICY, TINY_VPM
-from vampo.models.synthetic import SyntheticWindows
-from vampo.models.vae import encode_video, frames_to_tensor
+from vampo.models import VideoActionPolicy
+from vampo.models.presets import TINY_POLICY
 from vampo.pipeline.train_agm import TrainAGMConfig, train_agm
 from vampo.train import LoopConfig, latest_checkpoint, read_metrics
 
 
-def _vpm_and_cache(tmp_path, n: int) -> VideoPredictionModel:
-    """A seeded tiny VPM saved to tmp_path/vpm and a latent cache of `n` synthetic windows in tmp_path/c."""
-    torch.manual_seed(0)
-    vpm = VideoPredictionModel.from_config(TINY_VPM).eval()
-    vpm.save_pretrained(tmp_path / "vpm")
-
-    @torch.no_grad()
-    def enc(frames):
-        return encode_video(vpm.vae, frames_to_tensor(frames, 64))
-
-    encode_windows(SyntheticWindows(n=n, num_frames=2, size=64), enc, tmp_path / "c", shard_size=8)
-    return vpm
-
-
 def test_train_agm_and_resume(tmp_path):
-    vpm = _vpm_and_cache(tmp_path, 8)
+    vpm = vpm_and_cache(tmp_path, 8)
     frozen = {k: v.clone() for k, v in vpm.unet.state_dict().items()}
 
     def cfg(steps):
@@ -58,7 +42,7 @@ def test_train_agm_and_resume(tmp_path):
 
 
 def test_ema_policy_is_what_the_stage_saves(tmp_path):
-    _vpm_and_cache(tmp_path, 8)
+    vpm_and_cache(tmp_path, 8)
     loop = LoopConfig(steps=3, batch_size=2, log_every=1, checkpoint_every=10, device="cpu", tensorboard=False,
                       threads=1, lr=1e-2, ema_decay=0.5)  # fmt: skip
     train_agm(
@@ -77,7 +61,7 @@ def test_feature_cache_matches_the_vpm_and_init_copies_the_heads(tmp_path):
     from vampo.data.latents import LatentDataset
     from vampo.pipeline.train_agm import _inputs, extract_features
 
-    vpm = _vpm_and_cache(tmp_path, 6)
+    vpm = vpm_and_cache(tmp_path, 6)
     ds = LatentDataset(tmp_path / "c")
     policy = VideoActionPolicy(vpm, TINY_POLICY)
     cache = extract_features(policy, ds, list(range(5)), batch_size=3, seed=7, progress=False)
@@ -129,7 +113,7 @@ def test_pooled_preset_trains_a_pooled_policy(tmp_path):
 
     preset = load_config(TrainAGMConfig, "pooled", stage=STAGE)
     assert preset.policy == "tiny_pooled" and preset.loop.steps * preset.loop.batch_size == 1_024_000
-    _vpm_and_cache(tmp_path, 4)
+    vpm_and_cache(tmp_path, 4)
     loop = replace(preset.loop, steps=1, batch_size=2, device="cpu", tensorboard=False, threads=1)
     cfg = replace(preset, vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, loop=loop)
     train_agm(cfg, tmp_path / "a")
