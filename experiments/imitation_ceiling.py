@@ -33,15 +33,29 @@ from torch import nn
 
 from vampo.envs.tabletop.analysis import layout_features, state_windows, success_by_category
 
+INPUTS = ("state", "proprio", "scene")
+
+
+def input_columns(inputs: str, layout: bool) -> np.ndarray | None:
+    """Columns of the (robot 15 | scene 24 | task 33 | layout 10) window each `--inputs` keeps (None: all)."""
+    if inputs == "state":
+        return None
+    robot, task = np.arange(15), np.arange(39, 72)
+    if inputs == "proprio":
+        return np.concatenate([robot, task])
+    if not layout:
+        raise SystemExit("--inputs scene needs the fixture coordinates (drop --no-layout)")
+    return np.concatenate([robot, task, np.arange(72, 82)])
+
 
 class StateController:
     """Closed-loop controller of the MLP: the true state and the task in, the first `execute` actions out."""
 
     def __init__(self, net: nn.Module, mu: torch.Tensor, sd: torch.Tensor, chunk: int, execute: int,
-                 scenes: list[str], layout: bool = True):  # fmt: skip
+                 scenes: list[str], layout: bool = True, cols: np.ndarray | None = None):  # fmt: skip
         from vampo.envs.tabletop.tasks import TASKS
 
-        self.net, self.mu, self.sd, self.chunk, self.execute = net, mu, sd, chunk, execute
+        self.net, self.mu, self.sd, self.chunk, self.execute, self.cols = net, mu, sd, chunk, execute, cols
         self.onehot = np.zeros((len(scenes), len(TASKS)), np.float32)
         self.layout = (
             np.stack([layout_features(s) for s in scenes]) if layout else np.zeros((len(scenes), 0), np.float32)
@@ -56,6 +70,7 @@ class StateController:
 
     def act(self, obs, state, mask):
         x = np.concatenate([state["robot_obs"], state["scene_obs"], self.onehot, self.layout], 1)
+        x = x if self.cols is None else x[:, self.cols]
         with torch.no_grad():
             y = self.net((torch.as_tensor(x, dtype=torch.float32) - self.mu) / self.sd).numpy()
         y = y.reshape(len(x), self.chunk, 7)  # (N, K, 7)
@@ -82,6 +97,15 @@ def main() -> None:
         action="store_true",
         help="hide the fixture coordinates (the MLP then cannot tell scene variants apart: the pre-2026-12-15 numbers)",
     )
+    ap.add_argument("--suite", default="all", help="the tasks evaluated: all or fixtures (vampo.envs.tabletop.SUITES)")
+    ap.add_argument(
+        "--inputs",
+        default="state",
+        choices=INPUTS,
+        help="state: everything; proprio: robot_obs + task only (what the arm's state and the instruction tell, "
+        "i.e. blind); scene: proprio + the scene variant's fixture coordinates (blind to fixture states)",
+    )
+    ap.add_argument("--chains", type=int, default=0, help="also run this many 5-task chains of the suite (Avg Len)")
     ap.add_argument("--quick", action="store_true", help="500 steps, 1 start per task, scene A (numbers mean little)")
     args = ap.parse_args()
     if args.quick:
@@ -92,12 +116,15 @@ def main() -> None:
     torch.manual_seed(args.seed)
 
     from vampo.envs.chains import run_chains
-    from vampo.envs.tabletop.chains import start_state_for_task
+    from vampo.envs.tabletop.chains import eval_sequences, start_state_for_task
     from vampo.envs.tabletop.env import TabletopVecEnv
-    from vampo.envs.tabletop.tasks import TASKS
+    from vampo.envs.tabletop.tasks import suite_tasks
 
+    tasks = suite_tasks(args.suite)
     t0 = time.time()
     X, Y, A, n_ann = state_windows(args.data, args.chunk, layout=not args.no_layout)
+    cols = input_columns(args.inputs, not args.no_layout)
+    X = X if cols is None else X[:, cols]
     held = A >= int(0.9 * n_ann)  # the last 10 % of annotations: held-out subtasks, not held-out frames
     X, Y = torch.as_tensor(X), torch.as_tensor(Y)
     mu, sd = X[~held].mean(0), X[~held].std(0).clamp_min(1e-3)  # constant inputs (unused one-hots) stay finite
@@ -124,12 +151,13 @@ def main() -> None:
 
     def run(make_ctrl, seqs) -> tuple[float, dict[str, float]]:
         # both controllers act without grad
-        res = run_chains(make_ctrl([s for s, _, _ in seqs]), seqs, TabletopVecEnv.for_sequences(seqs), max_steps=360,
-                         progress=False)
+        res = run_chains(
+            make_ctrl([s for s, _, _ in seqs]), seqs, TabletopVecEnv.for_sequences(seqs), max_steps=360, progress=False
+        )
         return success_by_category(seqs, [r.completed for r in res.chains])
 
     controllers = {
-        "state_mlp": lambda sc: StateController(net, mu, sd, args.chunk, args.execute, sc, not args.no_layout)
+        "state_mlp": lambda sc: StateController(net, mu, sd, args.chunk, args.execute, sc, not args.no_layout, cols)
     }
     if args.policy:
         from vampo.data.text import SentenceEncoder
@@ -146,15 +174,24 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     results: dict[str, dict[str, dict]] = {name: {"subtask_success": {}, "per_category": {}} for name in controllers}
     for scene in args.scenes.split(","):
-        seqs = [(scene, start_state_for_task(t, scene, rng), (t,)) for t in TASKS for _ in range(args.per_task)]
+        seqs = [(scene, start_state_for_task(t, scene, rng), (t,)) for t in tasks for _ in range(args.per_task)]
         for name, make in controllers.items():
             rate, cats = run(make, seqs)
             results[name]["subtask_success"][scene] = rate
             results[name]["per_category"][scene] = cats
+    if args.chains:  # the suite's 5-task chains over all evaluated scenes, as `vampo evaluate` draws them
+        seqs = eval_sequences(args.chains, 5, args.scenes.split(","), seed=args.seed, suite=args.suite)
+        for name, make in controllers.items():
+            res = run_chains(make([s for s, _, _ in seqs]), seqs, TabletopVecEnv.for_sequences(seqs), max_steps=360,
+                             progress=False)  # fmt: skip
+            done = np.array([r.completed for r in res.chains])
+            results[name]["chains"] = {"n": len(seqs), "avg_len": round(float(done.mean()), 3),
+                                       "in_a_row": [round(float((done > k).mean()), 3) for k in range(5)]}  # fmt: skip
     mlp = results.pop("state_mlp")
     print(json.dumps({
         "benchmark": "imitation_ceiling", "data": args.data, "annotations": n_ann, "windows": int(len(X)),
-        "heldout_windows": int(held.sum()), "layout": not args.no_layout, "steps": args.steps, "execute": args.execute,
+        "heldout_windows": int(held.sum()), "layout": not args.no_layout, "inputs": args.inputs, "suite": args.suite,
+        "steps": args.steps, "execute": args.execute,
         "heldout_mse": round(val_mse, 4), "mean_guess_mse": round(guess_mse, 4),
         "episodes_per_scene_task": args.per_task, **mlp, "policies": results,
         "train_s": round(train_s, 1), "wall_s": round(time.time() - t0, 1),

@@ -61,9 +61,17 @@ def test_fixture_tasks_from_state_edits():
     )
     assert tasks_completed(st, end) == {"open_drawer", "move_slider_right", "turn_on_led", "turn_on_lightbulb"}
     assert tasks_completed(end, st) == {"close_drawer", "move_slider_left", "turn_off_led", "turn_off_lightbulb"}
-    half = {k: v.copy() for k, v in st.items()}
-    half["scene_obs"][S.DRAWER] = 0.6 * S.DRAWER_MAX  # past half but not into the last quarter
-    assert "open_drawer" not in tasks_completed(st, half)
+    # CALVIN's move_door_rel: a relative move past its share of the travel (0.12 of 0.275 m for the drawer)
+    part = {k: v.copy() for k, v in st.items()}
+    part["scene_obs"][S.DRAWER] = 0.40 * S.DRAWER_MAX
+    assert "open_drawer" not in tasks_completed(st, part)
+    part["scene_obs"][S.DRAWER] = 0.45 * S.DRAWER_MAX
+    assert "open_drawer" in tasks_completed(st, part)
+    mid, more = ({k: v.copy() for k, v in st.items()} for _ in range(2))  # from mid-travel: still relative
+    mid["scene_obs"][S.SLIDER], more["scene_obs"][S.SLIDER] = 0.5 * S.SLIDER_MAX, 0.95 * S.SLIDER_MAX
+    assert "move_slider_right" in tasks_completed(mid, more)
+    more["scene_obs"][S.SLIDER] = 0.9 * S.SLIDER_MAX
+    assert "move_slider_right" not in tasks_completed(mid, more)
 
 
 def test_lift_needs_a_held_block():

@@ -40,6 +40,11 @@ def test_demo_smoke_report(smoke_run):
         assert (out / rel).is_file(), rel
     md = (out / "report.md").read_text()
     assert "| `post_vpm_post_agm` |" in md and "success_in_a_row.png" in md
+    assert "| copy the first frame (no model) |" in md and "Protocol: " in md
+    lc = report["long_chains"]  # the same rows on longer chains (L-CALVIN in the full preset)
+    assert lc["chain_len"] == 3 and [r["name"] for r in lc["rows"]] == list(ROWS)
+    assert all(len(r["success_in_a_row"]) == 3 for r in lc["rows"]) and set(lc["avg_len_change"]) == set(ROWS[1:])
+    assert "## Chains of 3 (L-CALVIN)" in md
     # The post-trained VPM folder is complete (UNet + VAE), so `vampo evaluate vpm=` takes it as is.
     assert (out / "post_train" / "policy" / "vae" / "config.json").is_file()
 

@@ -23,3 +23,23 @@ def test_missing_policy_folder_is_named(tmp_path):
     cfg = load_config(EvaluateConfig, None, ["policy=/nope/policy"])
     with pytest.raises(FileNotFoundError, match="/nope/policy"):
         evaluate(cfg, tmp_path, progress=False)
+
+
+def test_fixture_suite_and_policy_options(tmp_path):
+    """The fixture suite over mixed scenes; a learned policy re-planning every 3 steps on shuffled features."""
+    cfg = load_config(EvaluateConfig, "smoke", ["policy=expert", "env.suite=fixtures", "env.scenes=[A,B,C,D]",
+                                                "env.num_chains=8", "record=0"], stage="evaluate")  # fmt: skip
+    res = evaluate(cfg, tmp_path / "expert", progress=False)
+    assert res["avg_len"] >= 4.5 and set(res["per_task"]) <= {
+        "open_drawer", "close_drawer", "move_slider_left", "move_slider_right",
+        "turn_on_led", "turn_off_led", "turn_on_lightbulb", "turn_off_lightbulb",
+    }  # fmt: skip
+    cfg = load_config(EvaluateConfig, "smoke", ["env.suite=fixtures", "env.num_chains=2", "env.batch=2",
+                                                "env.max_steps=12", "execute=3", "shuffle_features=true", "record=0"],
+                      stage="evaluate")  # fmt: skip
+    res = evaluate(cfg, tmp_path / "shipped", progress=False)
+    assert res["num_chains"] == 2
+    with pytest.raises(ValueError, match="'execute' / 'shuffle_features' need a learned policy"):
+        evaluate(load_config(EvaluateConfig, None, ["policy=expert", "execute=2"]), tmp_path / "x", progress=False)
+    with pytest.raises(ValueError, match="env.suite"):
+        evaluate(load_config(EvaluateConfig, None, ["env.suite=blocks"]), tmp_path / "y", progress=False)

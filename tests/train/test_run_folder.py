@@ -137,3 +137,20 @@ def test_wandb_gets_the_config_the_scalars_and_a_stable_run_id(tmp_path, monkeyp
     assert init["mode"] == "offline" and init["id"] == "abc123" and init["config"]["loop"]["lr"] == 0.1
     assert ("log", 3, {"loss": 0.5}) in calls and calls[-1] == ("finish",)
     assert read_run(tmp_path / "run")["wandb_id"] == "abc123"  # a resume continues the same W&B run
+
+
+def test_a_setting_added_since_the_run_resumes_at_its_default(tmp_path):
+    """A folder written before a setting existed resumes when the setting keeps its default, not otherwise."""
+    out = tmp_path / "run"
+    RunFolder(out, "s", C(data="y")).close()
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    del cfg["loop"]["lr"]  # as written by a version without loop.lr
+    (out / "config.yaml").write_text(yaml.safe_dump(cfg))
+    RunFolder(out, "s", C(data="y"), resume=True).close()  # lr at its default: the old run ran as it does now
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    del cfg["loop"]["lr"]
+    (out / "config.yaml").write_text(yaml.safe_dump(cfg))
+    with pytest.raises(RunFolderError, match=r"loop.lr: '<absent>' → 0.5"):
+        RunFolder(out, "s", C(data="y", loop=Loop(lr=0.5)), resume=True)
+    with pytest.raises(RunFolderError, match=r"data: 'y' → 'z'"):  # a stored key still counts as before
+        RunFolder(out, "s", C(data="z"), resume=True)

@@ -22,6 +22,16 @@ def policy_device(policy: Any) -> torch.device:
     return next(params, torch.empty(0)).device
 
 
+def derangement(n: int, rng: np.random.Generator) -> np.ndarray:
+    """A random permutation of range(n) that moves every index (identity for n = 1: nothing to swap with)."""
+    if n < 2:
+        return np.arange(n)
+    order = rng.permutation(n)
+    while (order == np.arange(n)).any():  # for n ≥ 2 about e⁻¹ of the draws succeed
+        order = rng.permutation(n)
+    return order
+
+
 class PolicyController:
     """A learned policy with `predict_actions(obs_batch, lang_batch, generator) -> (B, K, 7)`.
 
@@ -29,10 +39,18 @@ class PolicyController:
     paraphrases, MetaWorld's task sentences, CALVIN's validation annotations); the policy reads it as the string
     (CLIP-conditioned policies) or as its MiniLM embedding from `encoder`, computed once per subtask. Only the
     envs that need a new chunk are passed to the policy, in one batched call.
+
+    `execute` actions of each chunk run before the policy is asked again (0: the whole chunk). `shuffle_features`
+    (a diagnostic) hands each env another env's first-step features at every call, keeping its instruction and
+    proprioception: a policy that acts on what its VPM sees then fails.
     """
 
     def __init__(self, policy: Any, n: int, encoder: Any, cameras: Sequence[str], instruction: Callable[[str], str],
-                 seed: int = 0):  # fmt: skip
+                 seed: int = 0, execute: int = 0, shuffle_features: bool = False):  # fmt: skip
+        if execute < 0:
+            raise ValueError(f"execute must be >= 0 (0: the whole chunk), got {execute}")
+        self.execute = execute
+        self.shuffle = np.random.default_rng(seed) if shuffle_features else None
         self.policy = policy
         self.encoder = encoder
         self.cameras = tuple(cameras)
@@ -60,8 +78,14 @@ class PolicyController:
         if "robot_obs" in obs:  # proprioception, for heads that read it
             batch["robot_obs"] = np.asarray(obs["robot_obs"])[idx]
         lang = self.lang[idx] if self.embed else [self.texts[i] for i in idx]
-        chunk = self.policy.predict_actions(batch, lang, self.generator)  # (b, K, 7)
+        if self.shuffle is None:
+            chunk = self.policy.predict_actions(batch, lang, self.generator)  # (b, K, 7)
+        else:
+            order = derangement(len(idx), self.shuffle)
+            chunk = self.policy.predict_actions(batch, lang, self.generator, feature_order=torch.as_tensor(order))
         chunk = chunk.detach().cpu().numpy() if isinstance(chunk, torch.Tensor) else np.asarray(chunk)
+        if self.execute:
+            chunk = chunk[:, : self.execute]
         out = np.zeros((mask.shape[0], chunk.shape[1], 7), np.float32)
         out[idx] = chunk
         return out

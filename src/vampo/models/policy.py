@@ -227,11 +227,14 @@ class VideoActionPolicy(nn.Module):
 
     @torch.no_grad()
     def predict_actions(
-        self, obs_batch: dict[str, Any], lang_emb_batch: Any, generator: torch.Generator | None = None
-    ) -> Tensor:
+        self, obs_batch: dict[str, Any], lang_emb_batch: Any, generator: torch.Generator | None = None,
+        feature_order: Tensor | None = None,
+    ) -> Tensor:  # fmt: skip
         """Action chunks (B, K, 7) in [−1, 1] for B environments at once (gripper snapped to ±1).
 
         `obs_batch` holds uint8 (B, H, W, 3) per camera, and `robot_obs` (B, 15) when the AGM reads proprioception.
+        `feature_order` (B,), a diagnostic: env i acts on the first-step features of env `feature_order[i]` (its
+        own instruction and proprioception kept), which tells whether the policy acts on what its VPM sees.
         """
         proprio = None
         if self.uses_proprio:
@@ -244,6 +247,8 @@ class VideoActionPolicy(nn.Module):
         if tokens.shape[0] != first[0].shape[0]:
             raise ValueError(f"{first[0].shape[0]} observations but {tokens.shape[0]} instructions")
         feats = self.features(first, tokens, generator)
+        if feature_order is not None:
+            feats = feats[torch.as_tensor(feature_order, device=feats.device)]
         actions = self.agm.sample(self.agm_cond(feats, goal, proprio), generator)  # (B, K, 7)
         if self.cfg.binarize_gripper:
             actions[..., -1] = torch.where(actions[..., -1] >= 0, 1.0, -1.0)

@@ -74,6 +74,9 @@ class DemoConfig:
     train_agm: TrainAGMConfig = field(default_factory=TrainAGMConfig)
     # Closed-loop evaluation of every row (policy is filled in by the demo).
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+    # Chain environments: also evaluate every row on chains of this length, on the same seeds (10 = L-CALVIN);
+    # 0 skips it.
+    long_chains: int = 0
     # Effective rank of ∂a/∂v per row (policies are filled in by the demo); states=0 skips it. Its states are the
     # evaluation's starts ("env") or held-out cache windows ("cache").
     er: AnalyzeERConfig = field(default_factory=AnalyzeERConfig)
@@ -102,6 +105,9 @@ def check_config(cfg: DemoConfig) -> None:
     for key in ("threads", "heldout", "latent_steps"):
         if getattr(cfg, key) < 1:
             raise ValueError(f"demo config key {key!r} must be >= 1, got {getattr(cfg, key)}")
+    if cfg.long_chains < 0 or (cfg.long_chains and not hasattr(cfg.evaluate.env, "chain_len")):
+        raise ValueError(f"demo config key 'long_chains' ({cfg.long_chains}) needs a chain environment and must be "
+                         f">= 0; {cfg.evaluate.env.name} has no chains")  # fmt: skip
     if cfg.videos < 0 or cfg.val_every < 1 or cfg.val_limit < 0:
         raise ValueError("demo config keys 'videos', 'val_limit' must be >= 0 and 'val_every' >= 1")
     if cfg.base not in ("shipped", "build") and not (Path(cfg.base) / "vampo_policy.json").is_file():
@@ -207,11 +213,15 @@ def train_agm_stage(ta: TrainAGMConfig, vpm: Path, init: Path, cache: tuple[Path
     return run / "policy"
 
 
-def evaluate_stage(cfg: DemoConfig, name: str, policy: Any, encoder: Any, out: Path) -> dict[str, Any]:
+def evaluate_stage(cfg: DemoConfig, name: str, policy: Any, encoder: Any, out: Path,
+                   chain_len: int = 0) -> dict[str, Any]:  # fmt: skip
+    """Row `name` on the evaluation's chains or episodes; `chain_len` > 0: on chains of that length instead."""
     from vampo.pipeline.evaluate import STAGE as EVALUATE
     from vampo.pipeline.evaluate import evaluate
 
     run, ev = out / "eval" / name, replace(cfg.evaluate, policy=name)
+    if chain_len:
+        run, ev = out / "eval" / f"{name}_L{chain_len}", replace(ev, env=replace(ev.env, chain_len=chain_len))
     if stage_status(run, EVALUATE, ev, exempt=BOOKKEEPING) == "finished":
         return json.loads((run / "results.json").read_text())
     return evaluate(ev, run, policy=policy, encoder=encoder, resume=(run / "run.json").is_file())
@@ -316,6 +326,25 @@ def _benchmark(cfg: DemoConfig, results: dict[str, dict[str, Any]]) -> str:
             f"{base['max_steps']} steps)")  # fmt: skip
 
 
+def _protocol(cfg: DemoConfig, results: dict[str, dict[str, Any]]) -> str:
+    """One line for the report: which tasks, which scenes each part used, how the rows are scored."""
+    ev, train = cfg.evaluate.env, cfg.train_data
+    parts = []
+    if getattr(ev, "suite", None):
+        parts.append(f"suite `{ev.suite}`")
+    if getattr(train, "scenes", None) and cfg.data is None:
+        parts.append(f"post-training data: {train.episodes} episodes of scenes {'/'.join(train.scenes)}")
+    if results["base"]["metric"] == "chains":
+        scenes = "/".join(getattr(ev, "scenes", []))
+        seen = set(getattr(ev, "scenes", [])) <= set(getattr(train, "scenes", []) or [])
+        where = f" on scene{'s' if len(scenes) > 1 else ''} {scenes} ({'seen' if seen else 'unseen'} in training)"
+        parts.append(f"evaluation: {results['base']['num_chains']} chains of {results['base']['chain_len']}"
+                     f"{where if scenes else ''}")  # fmt: skip
+    if cfg.evaluate.execute:
+        parts.append(f"{cfg.evaluate.execute} actions of each chunk executed before re-planning")
+    return "; ".join(parts)
+
+
 def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
     """Run (or resume) the demo into `out`; returns report.json's content."""
     from vampo.data.text import SentenceEncoder
@@ -346,12 +375,15 @@ def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
         act = timed("action_mse", heldout_actions, policies, cache, cfg.heldout, cfg.seed)
         results = {name: timed(f"evaluate_{name}", evaluate_stage, cfg, name, p, encoder, out)
                    for name, p in policies.items()}  # fmt: skip
+        long = {name: timed(f"evaluate_{name}_L{cfg.long_chains}", evaluate_stage, cfg, name, p, encoder, out,
+                            cfg.long_chains) for name, p in policies.items()} if cfg.long_chains else {}  # fmt: skip
         er = timed("analyze_er", er_stage, cfg, policies, encoder, cache, out) if cfg.er.states > 0 else {}
 
         base_label = {"shipped": "the shipped tiny policy", "build": f"built here ({cfg.env} clips: VPM fine-tuned "
                       f"from {cfg.init_vpm}, a fresh AGM)"}.get(cfg.base, cfg.base)  # fmt: skip
         report = build_report(_benchmark(cfg, results), base_label, results, lat, act, er, cfg.latent_steps,
-                              timed.walls, out)  # fmt: skip
+                              timed.walls, out, long)  # fmt: skip
+        report["protocol"] = _protocol(cfg, results)
         report["wall_s"] = timed.total()
         report["resumed"] = resumed  # True: finished stages were skipped, so the wall times are this invocation's
         (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")

@@ -42,6 +42,11 @@ class EvaluateConfig:
     record: int = 2
     # Seeds the VPM's x_T and the AGM's noise during control (and the random policy, the expert noise).
     policy_seed: int = 0
+    # Actions of each predicted chunk executed before the policy is asked again; 0: the whole chunk (VPP's).
+    execute: int = 0
+    # Diagnostic: each chain acts on another chain's first-step features (a derangement of the batch at every call),
+    # keeping its own instruction and proprioception. A policy that acts on what its VPM sees then fails.
+    shuffle_features: bool = False
     # Where a learned policy runs: "auto" (CUDA when present), "cpu", "cuda" or "cuda:N". The environments stay on
     # the CPU; observations go to the policy's device and action chunks come back.
     device: str = "auto"
@@ -76,6 +81,11 @@ def check_config(cfg: EvaluateConfig, env: Environment) -> None:
         raise ValueError(f"evaluate config key {e}") from e
     if cfg.record < 0:
         raise ValueError(f"evaluate config key 'record' must be >= 0, got {cfg.record}")
+    if cfg.execute < 0:
+        raise ValueError(f"evaluate config key 'execute' must be >= 0 (0: the whole chunk), got {cfg.execute}")
+    if cfg.policy in REFERENCE_POLICIES and (cfg.execute or cfg.shuffle_features):
+        raise ValueError(f"evaluate config keys 'execute' / 'shuffle_features' need a learned policy, not "
+                         f"policy={cfg.policy}")  # fmt: skip
     if cfg.policy in REFERENCE_POLICIES and cfg.vpm is not None:
         raise ValueError(f"evaluate config key 'vpm': policy={cfg.policy} has no VPM to replace")
 
@@ -100,7 +110,7 @@ def evaluate(cfg: EvaluateConfig, out: str | Path, policy: Any = None, encoder: 
             learned = policy if policy is not None else load_policy(cfg.policy, cfg.vpm)
             if isinstance(learned, torch.nn.Module):  # any object with predict_actions works; modules move
                 learned = learned.to(device)
-            controller = _policy_factory(learned, encoder, cfg.policy_seed)
+            controller = _policy_factory(learned, encoder, cfg.policy_seed, cfg.execute, cfg.shuffle_features)
         outcome = env.evaluate(cfg.env, controller, seed=cfg.policy_seed, record=cfg.record, progress=progress)
         result = write_results(outcome, cfg, out, run)
         run.finish()
@@ -110,7 +120,7 @@ def evaluate(cfg: EvaluateConfig, out: str | Path, policy: Any = None, encoder: 
     return result
 
 
-def _policy_factory(policy: Any, encoder: Any, seed: int) -> Any:
+def _policy_factory(policy: Any, encoder: Any, seed: int, execute: int = 0, shuffle_features: bool = False) -> Any:
     from vampo.eval.controller import PolicyController, uses_sentence_embeddings
 
     if encoder is None and uses_sentence_embeddings(policy):
@@ -119,7 +129,7 @@ def _policy_factory(policy: Any, encoder: Any, seed: int) -> Any:
         encoder = SentenceEncoder()
 
     def factory(n: int, instruction: Any) -> PolicyController:
-        return PolicyController(policy, n, encoder, policy.cfg.cameras, instruction, seed=seed)
+        return PolicyController(policy, n, encoder, policy.cfg.cameras, instruction, seed, execute, shuffle_features)
 
     return factory
 

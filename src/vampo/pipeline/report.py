@@ -56,8 +56,11 @@ def _success_ci(result: dict[str, Any], n_boot: int = 2000) -> list[float]:
 
 def build_report(benchmark: str, base: str, results: dict[str, dict[str, Any]], lat: dict[str, Any],
                  act: dict[str, Any], er: dict[str, Any], latent_steps: int, walls: dict[str, float],
-                 out: Path) -> dict[str, Any]:  # fmt: skip
-    """report.json's content: one row per variant, plus the paired comparisons and where the pictures are."""
+                 out: Path, long: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:  # fmt: skip
+    """report.json's content: one row per variant, plus the paired comparisons and where the pictures are.
+
+    `long`: the rows' results on longer chains (L-CALVIN), reported beside the main table with their own paired
+    Avg Len changes."""
     from vampo.eval.protocol import paired_bootstrap_diff
 
     metric = results["base"]["metric"]
@@ -101,6 +104,13 @@ def build_report(benchmark: str, base: str, results: dict[str, dict[str, Any]], 
     }
     if metric == "episodes":
         report["tasks"] = results["base"]["tasks"]
+    if long:
+        report["long_chains"] = {
+            "chain_len": long["base"]["chain_len"],
+            "rows": [{"name": n, "success_in_a_row": long[n]["success_in_a_row"], "avg_len": long[n]["avg_len"],
+                      "avg_len_ci95": long[n]["avg_len_ci95"], "num_chains": long[n]["num_chains"]} for n in ROWS],
+            "avg_len_change": {n: paired_bootstrap_diff(_units(long["base"]), _units(long[n])) for n in ROWS[1:]},
+        }  # fmt: skip
     report["files"] = plots(results, lat, out)
     return report
 
@@ -146,7 +156,6 @@ def plot_spectrum(results: dict[str, dict[str, Any]], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
-
 
 
 def plot_latent_l1(lat: dict[str, Any], out: Path, color: str = COLORS["post_vpm"]) -> str:
@@ -291,6 +300,10 @@ def _table(report: dict[str, Any]) -> list[str]:
             lines.append(f"| `{r['name']}` | {sr} | {r['avg_len']:.3f} [{ci[0]:.2f}, {ci[1]:.2f}] | "
                          f"{r['latent_l1']:.4f} | {r['latent_cos']:.4f} | {_fmt(r.get('avg_er'), 2)} | "
                          f"{_fmt(r.get('avg_err'), 3)} |")  # fmt: skip
+        c = report["copy_first_frame"]
+        cells = ["copy the first frame (no model)", *[""] * (n + 1), f"{c['latent_l1']:.4f}", f"{c['latent_cos']:.4f}",
+                 "", ""]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
         lines += ["", f"{rows[0]['num_chains']} chains of {n} subtasks. Columns 1..{n}: fraction of chains with at "
                   "least k tasks completed in a row; Avg Len is their sum."]  # fmt: skip
         return lines
@@ -300,8 +313,30 @@ def _table(report: dict[str, Any]) -> list[str]:
         ci = r["mean_success_ci95"]
         lines.append(f"| `{r['name']}` | {r['mean_success']:.3f} [{ci[0]:.2f}, {ci[1]:.2f}] | {r['latent_l1']:.4f} | "
                      f"{r['latent_cos']:.4f} | {r['action_mse']:.3f} | {_fmt(r.get('avg_er'), 2)} |")  # fmt: skip
+    c = report["copy_first_frame"]
+    lines.append(f"| copy the first frame (no model) | | {c['latent_l1']:.4f} | {c['latent_cos']:.4f} | | |")
     lines += ["", f"{rows[0]['episodes']} seeded episodes; mean success = the mean over tasks of the per-task success "
               "rate (VPP's MetaWorld table)."]  # fmt: skip
+    return lines
+
+
+def _long_chains(report: dict[str, Any]) -> list[str]:
+    """The L-CALVIN table (the rows on longer chains), when the demo ran it."""
+    lc = report.get("long_chains")
+    if not lc:
+        return []
+    n = lc["chain_len"]
+    lines = ["", f"## Chains of {n} (L-CALVIN)", "", "| variant | " + " | ".join(str(k) for k in range(1, n + 1)) +
+             " | Avg Len (95 % CI) |", "|---|" + "---|" * n + "---|"]  # fmt: skip
+    for r in lc["rows"]:
+        ci = r["avg_len_ci95"]
+        sr = " | ".join(f"{x:.2f}" for x in r["success_in_a_row"])
+        lines.append(f"| `{r['name']}` | {sr} | {r['avg_len']:.3f} [{ci[0]:.2f}, {ci[1]:.2f}] |")
+    lines.append("")
+    for name, ch in lc["avg_len_change"].items():
+        lines.append(f"- `{name}` − `base` Avg Len on {lc['rows'][0]['num_chains']} chains of {n}: "
+                     f"{ch['mean_diff']:+.3f}, 95 % paired interval "
+                     f"[{ch['ci95_low']:+.3f}, {ch['ci95_high']:+.3f}].")  # fmt: skip
     return lines
 
 
@@ -309,7 +344,10 @@ def write_report_md(report: dict[str, Any], out: Path) -> Path:
     """report.md: the tables of report.json with the plots and videos embedded."""
     rows, files = report["rows"], report["files"]
     chains = report["metric"] == "chains"
-    lines = [f"# VAMPO demo — {report['benchmark']}", "", f"Base policy: {report['base']}.", "",
+    lines = [f"# VAMPO demo — {report['benchmark']}", "", f"Base policy: {report['base']}.", ""]
+    if report.get("protocol"):
+        lines += [f"Protocol: {report['protocol']}.", ""]
+    lines += [
              "Three variants of the same video action model, evaluated on the same "
              f"{'chains' if chains else 'episodes'} with the same noise (the paper's Table 1 rows). Latent metrics: "
              "held-out windows, ODE predictions from the same x_T, future frames only.", ""]  # fmt: skip
@@ -325,6 +363,7 @@ def write_report_md(report: dict[str, Any], out: Path) -> Path:
     for name, ch in report["avg_len_change" if chains else "success_change"].items():
         lines.append(f"- `{name}` − `base` {what}: {ch['mean_diff']:+.3f}, 95 % paired interval "
                      f"[{ch['ci95_low']:+.3f}, {ch['ci95_high']:+.3f}].")  # fmt: skip
+    lines += _long_chains(report)
     lines += _diagnosis(report)
     lines += _pictures(files, "Closed loop (static camera, first chain)" if chains else
                        "Closed loop (static camera, first episode)")  # fmt: skip

@@ -13,6 +13,7 @@ Only the main process (rank 0) checks and writes; other ranks get a RunFolder wh
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -61,11 +62,41 @@ def config_hash(cfg: Any, exempt: Iterable[str] = ()) -> str:
     return hashlib.sha256(json.dumps(flat, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def config_changes(old: dict[str, Any], new: dict[str, Any], exempt: Iterable[str] = ()) -> list[str]:
-    """'key: old → new' for every leaf that differs between two resolved configs (exempt keys ignored)."""
-    a, b = _flatten(old), _flatten(new)
-    keys = sorted(k for k in set(a) | set(b) if not _exempt(k, exempt) and a.get(k, "<absent>") != b.get(k, "<absent>"))
+def config_changes(old: dict[str, Any], new: dict[str, Any], exempt: Iterable[str] = (),
+                   defaults: dict[str, Any] | None = None) -> list[str]:  # fmt: skip
+    """'key: old → new' for every leaf that differs between two resolved configs (exempt keys ignored).
+
+    A key the old config lacks is unchanged when the new value is its `defaults` value: a run folder written
+    before a setting existed ran with what that setting's default does now.
+    """
+    a, b, d = _flatten(old), _flatten(new), _flatten(defaults or {})
+    keys = sorted(
+        k
+        for k in set(a) | set(b)
+        if not _exempt(k, exempt)
+        and a.get(k, "<absent>") != b.get(k, "<absent>")
+        and not (k not in a and k in d and b.get(k) == d[k])
+    )
     return [f"{k}: {a.get(k, '<absent>')!r} → {b.get(k, '<absent>')!r}" for k in keys]
+
+
+def _defaults_like(cfg: Any) -> dict[str, Any] | None:
+    """The class defaults of every leaf of `cfg`, nested as `cfg` (each nested config of its own class); None when a
+    class cannot be built without arguments."""
+    try:
+        blank = type(cfg)()
+    except TypeError:
+        return None
+    plain, out = config_to_dict(blank), {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            sub = _defaults_like(v)
+            if sub is not None:
+                out[f.name] = sub
+        else:
+            out[f.name] = plain[f.name]
+    return out
 
 
 def _jsonable(v: Any) -> Any:
@@ -106,7 +137,7 @@ def _contents(out: Path) -> set[str]:
 
 
 def stage_status(out: str | Path, stage: str, cfg: Any, exempt: Iterable[str] = ()) -> str:
-    """"new", "partial" or "finished" for a sub-stage folder the caller would run `cfg` in; a folder that holds
+    """ "new", "partial" or "finished" for a sub-stage folder the caller would run `cfg` in; a folder that holds
     another stage, or this stage under another config, raises naming the keys that differ."""
     out = Path(out)
     run = read_run(out)
@@ -132,8 +163,13 @@ def _changes_against(out: Path, cfg: Any, exempt: Iterable[str]) -> list[str]:
         old = None
     if not isinstance(old, dict):
         return [f"{path} is missing or unreadable"]
+
     # Compare what a YAML round trip of the new config gives, so tuples, floats and None compare as stored.
-    return config_changes(old, yaml.safe_load(yaml.safe_dump(config_to_dict(cfg))), exempt)
+    def roundtrip(d: Any) -> Any:
+        return yaml.safe_load(yaml.safe_dump(d))
+
+    defaults = _defaults_like(cfg)
+    return config_changes(old, roundtrip(config_to_dict(cfg)), exempt, roundtrip(defaults) if defaults else None)
 
 
 class RunFolder:
@@ -250,8 +286,9 @@ class RunFolder:
         try:
             import wandb
         except ImportError as e:
-            raise ImportError(f"loop.wandb={mode!r} needs Weights & Biases: pip install wandb (or loop.wandb=off)"
-                              ) from e
+            raise ImportError(
+                f"loop.wandb={mode!r} needs Weights & Biases: pip install wandb (or loop.wandb=off)"
+            ) from e
         run_id = self._run.get("wandb_id") or wandb.util.generate_id()
         if self._run.get("wandb_id") != run_id:
             self._write_run({**self._run, "wandb_id": run_id})

@@ -18,7 +18,7 @@ from vampo.envs.tabletop import scene as S
 from vampo.envs.tabletop.experts import PUSH_DIST, free_table_spot
 from vampo.envs.tabletop.physics import held_blocks, resting_blocks
 from vampo.envs.tabletop.scene import BLOCK_NAMES, blocks_view, layout_of, sample_start_state
-from vampo.envs.tabletop.tasks import CATEGORY_OF, TASK_CATEGORIES, TASKS
+from vampo.envs.tabletop.tasks import CATEGORY_OF, TASK_CATEGORIES, TASKS, suite_tasks
 
 _LOC = {
     S.SUPPORT_TABLE: "table",
@@ -191,21 +191,32 @@ def feasible_tasks(state: Mapping[str, np.ndarray] | SymbolicState, scene: str) 
 
 
 def sample_chain(
-    state: Mapping[str, np.ndarray], scene: str, length: int, rng: np.random.Generator, allow_repeats: bool = False
+    state: Mapping[str, np.ndarray],
+    scene: str,
+    length: int,
+    rng: np.random.Generator,
+    allow_repeats: bool = False,
+    suite: str = "all",
 ) -> tuple[str, ...] | None:
-    """A feasible chain of `length` tasks from `state` (category first, then task, uniformly), or None."""
+    """A feasible chain of `length` tasks of `suite` from `state` (category first, then task, uniformly), or None.
+
+    Without repeats where possible, as CALVIN; a chain longer than the suite allows (L-CALVIN's 10 on the 8 fixture
+    tasks) repeats tasks."""
     start = symbolic_state(state, scene)
+    pool = set(suite_tasks(suite))
+    cats_of = {c: [t for t in ts if t in pool] for c, ts in TASK_CATEGORIES.items()}
+    cats_of = {c: ts for c, ts in cats_of.items() if ts}
 
     def dfs(st: SymbolicState, chain: list[str], budget: list[int]) -> list[str] | None:
         if len(chain) == length:
             return chain
-        cats = [
-            c
-            for c in TASK_CATEGORIES
-            if any(feasible(st, t) and (allow_repeats or t not in chain) for t in TASK_CATEGORIES[c])
-        ]
+
+        def ok(t: str) -> bool:
+            return feasible(st, t) and (allow_repeats or t not in chain)
+
+        cats = [c for c, ts in cats_of.items() if any(ok(t) for t in ts)]
         for c in rng.permutation(cats):
-            options = [t for t in TASK_CATEGORIES[c] if feasible(st, t) and (allow_repeats or t not in chain)]
+            options = [t for t in cats_of[c] if ok(t)]
             for t in rng.permutation(options):
                 budget[0] -= 1
                 if budget[0] < 0:
@@ -217,21 +228,22 @@ def sample_chain(
 
     out = dfs(start, [], [2000])
     if out is None and not allow_repeats:
-        return sample_chain(state, scene, length, rng, allow_repeats=True)
+        return sample_chain(state, scene, length, rng, allow_repeats=True, suite=suite)
     return None if out is None else tuple(out)
 
 
 def eval_sequences(
-    num: int, length: int = 5, scenes: str | Sequence[str] = "D", seed: int = 0
+    num: int, length: int = 5, scenes: str | Sequence[str] = "D", seed: int = 0, suite: str = "all"
 ) -> list[tuple[str, dict[str, np.ndarray], tuple[str, ...]]]:
-    """CALVIN's evaluation list: `num` (scene, start state, chain) triples; a fixed seed gives a fixed list."""
+    """CALVIN's evaluation list: `num` (scene, start state, chain of `suite`'s tasks) triples; a fixed seed gives a
+    fixed list. Scenes take turns, so a batch of chains mixes them."""
     names = [scenes] if isinstance(scenes, str) else list(scenes)
     rng = np.random.default_rng(seed)
     out = []
     while len(out) < num:
         scene = names[len(out) % len(names)]
         state = sample_start_state(scene, rng)
-        chain = sample_chain(state, scene, length, rng)
+        chain = sample_chain(state, scene, length, rng, suite=suite)
         if chain is not None:
             out.append((scene, state, chain))
     return out

@@ -13,6 +13,7 @@ from vampo.envs.protocol import EvalOutcome, EvalSettings, PolicyFactory, Random
 from vampo.envs.tabletop.experts import ExpertController
 from vampo.envs.tabletop.generate import TabletopGenerate, generate_split
 from vampo.envs.tabletop.scene import SCENES
+from vampo.envs.tabletop.tasks import SUITES
 
 
 @dataclass
@@ -24,8 +25,10 @@ class TabletopEval(EvalSettings):
     num_chains: int = 100
     # 5 for CALVIN, 10 for L-CALVIN.
     chain_len: int = 5
-    # ABC→D: evaluate on the scene variant not seen in training.
+    # ABC→D: evaluate on the scene variant not seen in training (the demo suite: on the scenes it was trained on).
     scenes: list[str] = field(default_factory=lambda: ["D"])
+    # The tasks chains draw from: "all" (CALVIN's) or "fixtures" (the demo suite; `vampo.envs.tabletop.tasks.SUITES`).
+    suite: str = "all"
     # Fixes the list of chains, as CALVIN's fixed evaluation sequences.
     seed: int = 0
     # CALVIN's per-subtask step budget.
@@ -43,6 +46,8 @@ class TabletopEval(EvalSettings):
         bad = [s for s in self.scenes if s not in SCENES]
         if bad or not self.scenes:
             raise ValueError(f"env.scenes: unknown {bad} (known: {sorted(SCENES)})")
+        if self.suite not in SUITES:
+            raise ValueError(f"env.suite: unknown {self.suite!r} (known: {sorted(SUITES)})")
 
 
 def eval_instruction(task: str) -> str:
@@ -66,7 +71,7 @@ class Tabletop:
         from vampo.envs.tabletop.env import TabletopVecEnv
 
         settings.validate()
-        seqs = eval_sequences(settings.num_chains, settings.chain_len, settings.scenes, seed=settings.seed)
+        seqs = eval_sequences(settings.num_chains, settings.chain_len, settings.scenes, settings.seed, settings.suite)
         tally = ChainTally(record)
         for start in range(0, len(seqs), settings.batch):
             part = seqs[start : start + settings.batch]
@@ -89,7 +94,7 @@ class Tabletop:
         from vampo.envs.tabletop.chains import eval_sequences
         from vampo.envs.tabletop.env import TabletopVecEnv
 
-        seqs = eval_sequences(n, settings.chain_len, settings.scenes, seed=settings.seed)
+        seqs = eval_sequences(n, settings.chain_len, settings.scenes, settings.seed, settings.suite)
         env = TabletopVecEnv.for_sequences(seqs, settings.image_size, settings.gripper_size)
         states = {k: np.stack([np.asarray(st[k]) for _, st, _ in seqs]) for k in ("robot_obs", "scene_obs")}
         obs = env.reset(states=states)

@@ -20,6 +20,7 @@ from vampo.envs.tabletop.chains import sample_chain
 from vampo.envs.tabletop.instructions import sample_instruction
 from vampo.envs.tabletop.rollout import run_expert_chains
 from vampo.envs.tabletop.scene import SCENES, sample_start_state
+from vampo.envs.tabletop.tasks import SUITES
 
 
 @dataclass
@@ -31,6 +32,7 @@ class TabletopGenerate(GenerateSettings):
     split: str = "training"  # folder name under the output root
     episodes: int = 32  # chains to record (episodes whose first subtask fails are redrawn)
     chain_len: int = 5  # subtasks per chain (CALVIN 5, L-CALVIN 10)
+    suite: str = "all"  # the tasks chains draw from: "all" (CALVIN's) or "fixtures" (the demo suite)
     seed: int = 0  # fixes start states, chains, expert noise and paraphrases
     image_size: int = 64  # static camera (CALVIN: 200)
     gripper_size: int = 32  # gripper camera (CALVIN: 84)
@@ -47,6 +49,8 @@ class TabletopGenerate(GenerateSettings):
         for key in ("episodes", "chain_len", "batch", "max_steps", "image_size", "gripper_size"):
             if getattr(self, key) < 1:
                 raise ValueError(f"{key} must be >= 1, got {getattr(self, key)}")
+        if self.suite not in SUITES:
+            raise ValueError(f"suite: unknown {self.suite!r} (known: {sorted(SUITES)})")
         if not self.noise >= 0:
             raise ValueError(f"noise must be >= 0, got {self.noise}")
         if self.paraphrases not in ("train", "eval"):
@@ -81,7 +85,7 @@ def generate_split(out: str | Path, cfg: TabletopGenerate, encoder: Any = None, 
                 chain = None
                 while chain is None:
                     st = sample_start_state(sc, rng)
-                    chain = sample_chain(st, sc, cfg.chain_len, rng)
+                    chain = sample_chain(st, sc, cfg.chain_len, rng, suite=cfg.suite)
                 starts.append(st)
                 chains.append(chain)
             results = run_expert_chains(scenes, starts, chains, rng, max_steps=cfg.max_steps, noise=cfg.noise,

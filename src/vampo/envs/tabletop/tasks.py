@@ -1,8 +1,9 @@
 """The task oracle: which of the 33 tasks a transition completed, judged only from the start and end state.
 
 Like CALVIN's `Tasks`, success depends only on (start_state, end_state); thresholds follow CALVIN: 60° of
-rotation, 10 cm of pushing, 5 cm of lifting, a state change of the LED and the bulb; the drawer and the
-sliding lid must move from one half of their travel into the last quarter of the other. A state is any
+rotation, 10 cm of pushing, 5 cm of lifting, a state change of the LED and the bulb, and CALVIN's
+`move_door_rel` for the drawer and the sliding lid: moved the right way by CALVIN's share of the travel
+(drawer 0.12 of 0.275 m, lid 0.15 of 0.35 m), wherever it started. A state is any
 mapping with `robot_obs` (15,) and `scene_obs` (24,) (an observation dict works), or the batched form with a
 leading env dim. `push_into_drawer` (CALVIN's 34th task) is absent.
 """
@@ -20,7 +21,9 @@ from vampo.envs.tabletop.scene import BLOCK_NAMES, LayoutBatch, blocks_view, wra
 ROTATE_MIN = np.deg2rad(60.0)
 PUSH_MIN = 0.10
 LIFT_MIN = 0.05
-FIXTURE_END = 0.25  # drawer / lid: done when moved from one half of its travel into the far quarter
+# CALVIN's move_door_rel thresholds as shares of the joint's travel (new_playtable_tasks.yaml over the URDF limits)
+DRAWER_MOVE = 0.12 / 0.275
+SLIDER_MOVE = 0.15 / 0.35
 
 
 def _block_tasks(kind: str, suffixes: Sequence[str]) -> list[str]:
@@ -41,6 +44,20 @@ TASK_CATEGORIES: dict[str, list[str]] = {
 TASKS: tuple[str, ...] = tuple(t for ts in TASK_CATEGORIES.values() for t in ts)
 TASK_INDEX = {t: i for i, t in enumerate(TASKS)}
 CATEGORY_OF = {t: c for c, ts in TASK_CATEGORIES.items() for t in ts}
+# Task suites a chain draws from (`env.suite`). "all": CALVIN's tasks. "fixtures": the articulated ones (drawer,
+# sliding lid, button/LED, switch/bulb), whose parts are large enough at 64 px for a CPU-scale policy to see and
+# which an MLP on the true state clones (docs/design.md §13, the demo suite).
+SUITES: dict[str, tuple[str, ...]] = {
+    "all": TASKS,
+    "fixtures": tuple(t for c in ("drawer", "slider", "led", "lightbulb") for t in TASK_CATEGORIES[c]),
+}
+
+
+def suite_tasks(suite: str) -> tuple[str, ...]:
+    """The tasks of a named suite (`SUITES`)."""
+    if suite not in SUITES:
+        raise ValueError(f"unknown suite {suite!r}; known suites: {sorted(SUITES)}")
+    return SUITES[suite]
 
 
 def task_id(task: str) -> int:
@@ -95,13 +112,13 @@ def completion_matrix(
     done["place_in_drawer"] = (held0 & drawer1).any(-1)
     done["stack_block"] = (held0 & stacked1).any(-1)
     done["unstack_block"] = (stacked0 & table1).any(-1)
-    # from one half of the travel to the far quarter, so a subtask leaves the fixture clearly open or closed
-    dr0, dr1 = s0[:, S.DRAWER] / S.DRAWER_MAX, s1[:, S.DRAWER] / S.DRAWER_MAX
-    sl0, sl1 = s0[:, S.SLIDER] / S.SLIDER_MAX, s1[:, S.SLIDER] / S.SLIDER_MAX
-    done["open_drawer"] = (dr0 < 0.5) & (dr1 > 1 - FIXTURE_END)
-    done["close_drawer"] = (dr0 > 0.5) & (dr1 < FIXTURE_END)
-    done["move_slider_left"] = (sl0 > 0.5) & (sl1 < FIXTURE_END)
-    done["move_slider_right"] = (sl0 < 0.5) & (sl1 > 1 - FIXTURE_END)
+    # relative moves, as CALVIN's move_door_rel (the share of travel is CALVIN's, the start does not matter)
+    d_drawer = (s1[:, S.DRAWER] - s0[:, S.DRAWER]) / S.DRAWER_MAX
+    d_slider = (s1[:, S.SLIDER] - s0[:, S.SLIDER]) / S.SLIDER_MAX
+    done["open_drawer"] = d_drawer > DRAWER_MOVE
+    done["close_drawer"] = d_drawer < -DRAWER_MOVE
+    done["move_slider_left"] = d_slider < -SLIDER_MOVE
+    done["move_slider_right"] = d_slider > SLIDER_MOVE
     for key, idx in (("led", S.LED), ("lightbulb", S.LIGHTBULB)):
         on0, on1 = s0[:, idx] > 0.5, s1[:, idx] > 0.5
         done[f"turn_on_{key}"] = ~on0 & on1

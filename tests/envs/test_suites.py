@@ -1,0 +1,53 @@
+"""Task suites of the tabletop (`env.suite`): chains drawn from a subset of the tasks."""
+
+import numpy as np
+import pytest
+
+from vampo.envs.tabletop.chains import apply, eval_sequences, feasible, symbolic_state
+from vampo.envs.tabletop.environment import TabletopEval
+from vampo.envs.tabletop.generate import TabletopGenerate
+from vampo.envs.tabletop.rollout import run_expert_chains
+from vampo.envs.tabletop.tasks import SUITES, TASKS, suite_tasks
+
+
+def test_suites():
+    assert suite_tasks("all") == TASKS
+    assert set(suite_tasks("fixtures")) == {
+        "open_drawer", "close_drawer", "move_slider_left", "move_slider_right",
+        "turn_on_led", "turn_off_led", "turn_on_lightbulb", "turn_off_lightbulb",
+    }  # fmt: skip
+    with pytest.raises(ValueError, match="unknown suite 'blocks'"):
+        suite_tasks("blocks")
+
+
+@pytest.mark.parametrize("length", [5, 10])
+def test_fixture_chains_are_feasible_and_from_the_suite(length):
+    seqs = eval_sequences(24, length, ["A", "B", "C", "D"], seed=3, suite="fixtures")
+    assert [s for s, _, _ in seqs[:4]] == ["A", "B", "C", "D"]  # scenes take turns: a batch mixes them
+    for scene, state, chain in seqs:
+        assert len(chain) == length and set(chain) <= set(SUITES["fixtures"])
+        if length <= len(SUITES["fixtures"]):
+            assert len(set(chain)) == length  # no repeats while the suite has enough tasks (CALVIN)
+        st = symbolic_state(state, scene)
+        for task in chain:
+            assert feasible(st, task), (chain, task)
+            st = apply(st, task, scene)
+
+
+def test_the_default_suite_keeps_the_chains():
+    a, b = eval_sequences(12, 5, "D", seed=0), eval_sequences(12, 5, "D", seed=0, suite="all")
+    assert [x[2] for x in a] == [x[2] for x in b]
+    assert all(np.array_equal(x[1]["scene_obs"], y[1]["scene_obs"]) for x, y in zip(a, b, strict=True))
+
+
+def test_experts_finish_fixture_chains():
+    seqs = eval_sequences(40, 5, ["A", "B", "C", "D"], seed=1, suite="fixtures")
+    res = run_expert_chains([s[0] for s in seqs], [s[1] for s in seqs], [s[2] for s in seqs], np.random.default_rng(0))
+    assert np.mean([r.completed for r in res]) >= 4.75
+
+
+def test_unknown_suite_names_the_key():
+    with pytest.raises(ValueError, match="env.suite"):
+        TabletopEval(suite="blocks").validate()
+    with pytest.raises(ValueError, match="suite"):
+        TabletopGenerate(suite="blocks").validate()

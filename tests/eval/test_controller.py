@@ -1,0 +1,78 @@
+"""PolicyController: executing part of a chunk, and the feature-shuffle diagnostic."""
+
+import numpy as np
+import pytest
+import torch
+
+from vampo.eval.controller import PolicyController, derangement
+from vampo.models.assets import load_shipped_policy
+
+
+class Zeros:
+    dim = 384
+
+    def encode(self, texts):
+        return np.zeros((len(texts), self.dim), np.float32)
+
+
+def test_derangement_moves_every_index():
+    rng = np.random.default_rng(0)
+    for n in (2, 3, 7, 50):
+        for _ in range(20):
+            order = derangement(n, rng)
+            assert sorted(order) == list(range(n)) and (order != np.arange(n)).all()
+    assert derangement(1, rng).tolist() == [0]
+
+
+class Recorder:
+    """A policy whose chunk says which env's features it acted on: action[i, :, 0] = feature_order[i]."""
+
+    cfg = type("Cfg", (), {"cameras": ("rgb_static",)})()
+
+    def __init__(self):
+        self.orders = []
+
+    def parameters(self):
+        return iter(())
+
+    def predict_actions(self, obs, lang, generator, feature_order=None):
+        b = obs["rgb_static"].shape[0]
+        order = torch.arange(b) if feature_order is None else torch.as_tensor(feature_order)
+        self.orders.append(order.tolist())
+        out = torch.zeros(b, 10, 7)
+        out[..., 0] = order[:, None].float()
+        return out
+
+
+def test_execute_and_shuffle():
+    pol = Recorder()
+    obs = {"rgb_static": np.zeros((4, 8, 8, 3), np.uint8)}
+    mask = np.ones(4, bool)
+    ctl = PolicyController(pol, 4, Zeros(), ("rgb_static",), str, seed=0, execute=3)
+    ctl.begin({}, ["a"] * 4, mask)
+    chunk = ctl.act(obs, {}, mask)
+    assert chunk.shape == (4, 3, 7)  # only the first 3 actions are handed to the env's chunk queue
+    assert chunk[:, 0, 0].tolist() == [0, 1, 2, 3]  # no shuffle: every env acts on its own features
+
+    ctl = PolicyController(pol, 4, Zeros(), ("rgb_static",), str, seed=0, shuffle_features=True)
+    ctl.begin({}, ["a"] * 4, mask)
+    chunk = ctl.act(obs, {}, mask)
+    assert chunk.shape == (4, 10, 7)
+    assert (chunk[:, 0, 0] != np.arange(4)).all()  # each env acted on another env's features
+    with pytest.raises(ValueError, match="execute"):
+        PolicyController(pol, 4, Zeros(), ("rgb_static",), str, execute=-1)
+
+
+def test_feature_order_permutes_only_the_features():
+    policy = load_shipped_policy().eval()
+    cams = policy.cfg.cameras
+    rng = np.random.default_rng(0)
+    obs = {c: rng.integers(0, 255, (3, 64, 64, 3), dtype=np.uint8) for c in cams}
+    obs["robot_obs"] = rng.normal(size=(3, 15)).astype(np.float32)
+    lang = np.zeros((3, 384), np.float32)
+
+    def run(order=None):
+        return policy.predict_actions(obs, lang, torch.Generator().manual_seed(0), feature_order=order)
+
+    assert torch.equal(run(), run(torch.arange(3)))
+    assert not torch.equal(run(), run(torch.tensor([1, 2, 0])))
