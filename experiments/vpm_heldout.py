@@ -54,8 +54,8 @@ def main() -> None:
     from vampo.diffusion import euler_sample, karras_sigmas
     from vampo.eval.video import latent_metrics
     from vampo.models.assets import load_shipped_policy
+    from vampo.models.text import cond_from_batch
     from vampo.models.vpm import VideoPredictionModel
-    from vampo.pipeline.pretrain_vpm import cond_from_batch
 
     t0 = time.time()
     vpm = load_shipped_policy().vpm if args.vpm == "shipped" else VideoPredictionModel.from_pretrained(args.vpm)
@@ -74,7 +74,7 @@ def main() -> None:
         items = [bank_items[i] for i in idx] if split == "training" else [ds[i] for i in idx]
         batch = collate_latents(items)
         x0 = batch["latents"].float()  # (N, F, C, h, w)
-        cond = cond_from_batch(batch, torch.device("cpu"))
+        cond = cond_from_batch(batch, vpm.text_encoder_or(), torch.device("cpu"))
         g = torch.Generator().manual_seed(args.seed)
         with torch.no_grad():
             x_T = torch.randn(x0.shape, generator=g)  # (N, F, C, h, w), scaled by each σ_max below

@@ -51,3 +51,21 @@ def test_unknown_suite_names_the_key():
         TabletopEval(suite="blocks").validate()
     with pytest.raises(ValueError, match="suite"):
         TabletopGenerate(suite="blocks").validate()
+
+
+def test_markovian_experts_keep_full_speed_and_the_random_stream():
+    from vampo.envs.tabletop.experts import TabletopExpert
+
+    seqs = eval_sequences(4, 1, "A", seed=0, suite="fixtures")
+    state = {k: np.stack([s[1][k] for s in seqs]) for k in ("robot_obs", "scene_obs")}
+    tasks = [s[2][0] for s in seqs]
+    varied = TabletopExpert(["A"] * 4, rng=np.random.default_rng(0))
+    fixed = TabletopExpert(["A"] * 4, rng=np.random.default_rng(0), speed=(1.0, 1.0))
+    varied.begin(state, tasks)
+    fixed.begin(state, tasks)
+    assert (fixed.speed == 1.0).all() and (varied.speed < 1.0).all()
+    assert varied.rng.random() == fixed.rng.random()  # the same draws were taken: nothing else changes
+    with pytest.raises(ValueError, match="expert_speed"):
+        TabletopGenerate(expert_speed=[0.5]).validate()
+    with pytest.raises(ValueError, match="speed range"):
+        TabletopExpert("A", speed=(0.0, 1.0))

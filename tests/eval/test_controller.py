@@ -76,3 +76,20 @@ def test_feature_order_permutes_only_the_features():
 
     assert torch.equal(run(), run(torch.arange(3)))
     assert not torch.equal(run(), run(torch.tensor([1, 2, 0])))
+
+
+def test_bf16_features_are_close_and_the_heads_stay_fp32():
+    policy = load_shipped_policy().eval()
+    rng = np.random.default_rng(1)
+    obs = {c: rng.integers(0, 255, (3, 64, 64, 3), dtype=np.uint8) for c in policy.cfg.cameras}
+    first = policy.encode_observation(obs)
+    tokens, _ = policy.text(np.zeros((3, 384), np.float32))
+    ref = policy.features(first, tokens, torch.Generator().manual_seed(0))
+    low = policy.features(first, tokens, torch.Generator().manual_seed(0), autocast=torch.bfloat16)
+    assert low.dtype == torch.float32 and ((low - ref).abs().mean() / ref.abs().mean()) < 0.02
+    obs["robot_obs"] = np.zeros((3, 15), np.float32)
+    ctl = PolicyController(policy, 3, Zeros(), policy.cfg.cameras, str, seed=0, feature_dtype="bf16")
+    ctl.begin({}, ["a"] * 3, np.ones(3, bool))
+    assert np.isfinite(ctl.act(obs, {}, np.ones(3, bool))).all()
+    with pytest.raises(ValueError, match="feature_dtype"):
+        PolicyController(policy, 3, Zeros(), policy.cfg.cameras, str, feature_dtype="fp16")

@@ -128,3 +128,20 @@ def test_pooled_preset_trains_a_pooled_policy(tmp_path):
     assert all(torch.allclose(sa[k], sb[k], rtol=0, atol=1e-20) for k in sa)
     with pytest.raises(ValueError, match="policy config mismatch.*feature_pool"):
         train_agm(replace(tune, policy="tiny"), tmp_path / "c2")
+
+
+def test_proprio_false_trains_a_head_without_proprioception(tmp_path):
+    """`proprio=false`: the AGM sees only the features and the instruction, as VPP's head; it acts without robot_obs."""
+    import numpy as np
+
+    vpm_and_cache(tmp_path, 4)
+    loop = LoopConfig(steps=1, batch_size=2, log_every=1, checkpoint_every=10, device="cpu", tensorboard=False,
+                      threads=1)  # fmt: skip
+    cfg = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, proprio=False, loop=loop)
+    train_agm(cfg, tmp_path / "a")
+    policy = VideoActionPolicy.from_pretrained(tmp_path / "a" / "policy")
+    assert not policy.uses_proprio and policy.cfg.agm.proprio_dim == 0
+    obs = {c: np.zeros((2, 64, 64, 3), np.uint8) for c in policy.cfg.cameras}  # no robot_obs needed
+    assert policy.predict_actions(obs, np.zeros((2, 384), np.float32)).shape == (2, 10, 7)
+    with pytest.raises(ValueError, match="'proprio'.*differs from init"):
+        train_agm(replace(cfg, proprio=True, init=str(tmp_path / "a" / "policy")), tmp_path / "b")

@@ -22,6 +22,9 @@ def policy_device(policy: Any) -> torch.device:
     return next(params, torch.empty(0)).device
 
 
+FEATURE_DTYPES = {"fp32": None, "bf16": torch.bfloat16}
+
+
 def derangement(n: int, rng: np.random.Generator) -> np.ndarray:
     """A random permutation of range(n) that moves every index (identity for n = 1: nothing to swap with)."""
     if n < 2:
@@ -42,14 +45,20 @@ class PolicyController:
 
     `execute` actions of each chunk run before the policy is asked again (0: the whole chunk). `shuffle_features`
     (a diagnostic) hands each env another env's first-step features at every call, keeping its instruction and
-    proprioception: a policy that acts on what its VPM sees then fails.
+    proprioception: a policy that acts on what its VPM sees then fails. `feature_dtype` "bf16" runs the VPM's first
+    step under bfloat16 autocast.
     """
 
     def __init__(self, policy: Any, n: int, encoder: Any, cameras: Sequence[str], instruction: Callable[[str], str],
-                 seed: int = 0, execute: int = 0, shuffle_features: bool = False):  # fmt: skip
+                 seed: int = 0, execute: int = 0, shuffle_features: bool = False,
+                 feature_dtype: str = "fp32"):  # fmt: skip
         if execute < 0:
             raise ValueError(f"execute must be >= 0 (0: the whole chunk), got {execute}")
+        if feature_dtype not in FEATURE_DTYPES:
+            raise ValueError(f"feature_dtype must be one of {list(FEATURE_DTYPES)}, got {feature_dtype!r}")
         self.execute = execute
+        # only passed on when not fp32, so policies without the keyword (test doubles, other heads) keep working
+        self.extra = {} if feature_dtype == "fp32" else {"feature_autocast": FEATURE_DTYPES[feature_dtype]}
         self.shuffle = np.random.default_rng(seed) if shuffle_features else None
         self.policy = policy
         self.encoder = encoder
@@ -78,11 +87,10 @@ class PolicyController:
         if "robot_obs" in obs:  # proprioception, for heads that read it
             batch["robot_obs"] = np.asarray(obs["robot_obs"])[idx]
         lang = self.lang[idx] if self.embed else [self.texts[i] for i in idx]
-        if self.shuffle is None:
-            chunk = self.policy.predict_actions(batch, lang, self.generator)  # (b, K, 7)
-        else:
-            order = derangement(len(idx), self.shuffle)
-            chunk = self.policy.predict_actions(batch, lang, self.generator, feature_order=torch.as_tensor(order))
+        extra = dict(self.extra)
+        if self.shuffle is not None:
+            extra["feature_order"] = torch.as_tensor(derangement(len(idx), self.shuffle))
+        chunk = self.policy.predict_actions(batch, lang, self.generator, **extra)  # (b, K, 7)
         chunk = chunk.detach().cpu().numpy() if isinstance(chunk, torch.Tensor) else np.asarray(chunk)
         if self.execute:
             chunk = chunk[:, : self.execute]

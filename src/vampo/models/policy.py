@@ -188,12 +188,15 @@ class VideoActionPolicy(nn.Module):
             out.append(encode(self.vpm.vae, x))  # (B, C, h, w)
         return out
 
-    def features(self, first_latents: list[Tensor], text_tokens: Tensor, generator: torch.Generator | None = None):
-        """First-step VPM tokens (B, F, n_cams·h·w / feature_pool², C_feat); the VPM runs without gradients."""
-        with torch.no_grad():
+    def features(self, first_latents: list[Tensor], text_tokens: Tensor, generator: torch.Generator | None = None,
+                 autocast: torch.dtype | None = None) -> Tensor:  # fmt: skip
+        """First-step VPM tokens (B, F, n_cams·h·w / feature_pool², C_feat), float32; the VPM runs without gradients,
+        under `autocast` (e.g. torch.bfloat16: faster where the CPU or GPU has bf16 units) when given."""
+        dev = first_latents[0].device.type
+        with torch.no_grad(), torch.autocast(dev, dtype=autocast or torch.bfloat16, enabled=autocast is not None):
             return camera_tokens(
                 self.vpm, first_latents, text_tokens, generator, self.cfg.video_former.num_frames, self.cfg.feature_pool
-            )
+            ).float()
 
     @property
     def uses_proprio(self) -> bool:
@@ -228,13 +231,14 @@ class VideoActionPolicy(nn.Module):
     @torch.no_grad()
     def predict_actions(
         self, obs_batch: dict[str, Any], lang_emb_batch: Any, generator: torch.Generator | None = None,
-        feature_order: Tensor | None = None,
+        feature_order: Tensor | None = None, feature_autocast: torch.dtype | None = None,
     ) -> Tensor:  # fmt: skip
         """Action chunks (B, K, 7) in [−1, 1] for B environments at once (gripper snapped to ±1).
 
         `obs_batch` holds uint8 (B, H, W, 3) per camera, and `robot_obs` (B, 15) when the AGM reads proprioception.
         `feature_order` (B,), a diagnostic: env i acts on the first-step features of env `feature_order[i]` (its
         own instruction and proprioception kept), which tells whether the policy acts on what its VPM sees.
+        `feature_autocast`: the dtype the VPM's first step runs in (`features`); the heads stay float32.
         """
         proprio = None
         if self.uses_proprio:
@@ -246,7 +250,7 @@ class VideoActionPolicy(nn.Module):
         tokens, goal = self.text(lang_emb_batch)
         if tokens.shape[0] != first[0].shape[0]:
             raise ValueError(f"{first[0].shape[0]} observations but {tokens.shape[0]} instructions")
-        feats = self.features(first, tokens, generator)
+        feats = self.features(first, tokens, generator, feature_autocast)
         if feature_order is not None:
             feats = feats[torch.as_tensor(feature_order, device=feats.device)]
         actions = self.agm.sample(self.agm_cond(feats, goal, proprio), generator)  # (B, K, 7)

@@ -58,6 +58,9 @@ class TrainAGMConfig(CacheStageConfig):
     # Snap the executed gripper action to ±1 (CALVIN's binary gripper); None keeps the preset's. MetaWorld's
     # experts grip with partial effort, so its data wants False (docs/metaworld.md).
     binarize_gripper: bool | None = None
+    # A fresh head reads proprioception (robot_obs) when its preset does (tiny, tiny_pooled); false: it does not,
+    # as VPP's head (the AGM then sees only the VPM's features and the instruction). None keeps the preset's.
+    proprio: bool | None = None
     # A policy folder whose `goal_encoder/` (VPP's OpenAI CLIP text tower, e.g. a `vampo convert vpp` output) a
     # fresh head with goal "openai_clip" (the vpp preset) embeds its goals with; None otherwise.
     goal_encoder: str | None = None
@@ -183,6 +186,9 @@ def build_policy(cfg: TrainAGMConfig, vpm: VideoPredictionModel, device: torch.d
                              "policy=null to fine-tune init's own architecture") from e  # fmt: skip
         if cfg.binarize_gripper is not None:
             policy.cfg = replace(policy.cfg, binarize_gripper=cfg.binarize_gripper)
+        if cfg.proprio is not None and cfg.proprio != policy.uses_proprio:
+            raise ValueError(f"train-agm config key 'proprio' ({cfg.proprio}) differs from init's AGM (proprio_dim="
+                             f"{policy.cfg.agm.proprio_dim}); a fine-tune keeps init's inputs")  # fmt: skip
         return policy.to(device)
     with torch.random.fork_rng():
         torch.manual_seed(cfg.loop.seed)
@@ -190,6 +196,11 @@ def build_policy(cfg: TrainAGMConfig, vpm: VideoPredictionModel, device: torch.d
         preset = policy_preset(cfg.policy or "tiny")
         if cfg.binarize_gripper is not None:
             preset = replace(preset, binarize_gripper=cfg.binarize_gripper)
+        if cfg.proprio is False:
+            preset = replace(preset, agm=replace(preset.agm, proprio_dim=0))
+        elif cfg.proprio and not preset.agm.proprio_dim:
+            raise ValueError(f"train-agm config key 'proprio': preset {cfg.policy or 'tiny'!r} has no proprioception "
+                             "input (VPP's head)")  # fmt: skip
         goal = None
         if preset.goal == "openai_clip":
             if cfg.goal_encoder is None:

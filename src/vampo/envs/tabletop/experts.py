@@ -5,7 +5,8 @@ close until it is held, lift, ...). Each phase's target is recomputed every step
 (block, handle and knob positions), a phase ends when its condition on the state holds, and a phase whose
 grasp or handle was lost jumps back to its retry phase, so the experts recover from their own noise.
 `act` returns one action batch for all envs; Gaussian action noise and a per-subtask speed (from the
-numpy Generator passed in) make the demonstrations vary.
+numpy Generator passed in) make the demonstrations vary. The speed is a hidden variable (what the expert does is
+then not a function of what is observed); `speed=(1, 1)` makes it Markovian up to the i.i.d. noise.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ MAX_RETRIES = 4
 PUSH_DIST = 0.13
 ROTATE_BY = np.deg2rad(80.0)
 XY_TOL, Z_TOL, YAW_TOL = 0.005, 0.005, 0.05
+SPEED = (0.65, 1.0)  # per-subtask speed limit range of the demonstrations
 
 
 def _phase(kind, ref=SELF, z=0.0, zmode=Z_REL, held_xy=False, ofs=(0.0, 0.0), yaw=0.0, grip=OPEN, val=0.0,
@@ -69,10 +71,16 @@ def stack_target(rest_code: np.ndarray, resting: np.ndarray, held: int) -> int:
 
 
 class TabletopExpert:
-    """Batched scripted expert: `begin(state, tasks)` at each subtask start, then `act(state)` every step."""
+    """Batched scripted expert: `begin(state, tasks)` at each subtask start, then `act(state)` every step.
+
+    `speed` (lo, hi): each subtask's speed limit is drawn uniformly from it (1 = full speed)."""
 
     def __init__(self, scenes: str | Sequence[str] | LayoutBatch, num_envs: int | None = None,
-                 noise: float = 0.1, rng: np.random.Generator | None = None):  # fmt: skip
+                 noise: float = 0.1, rng: np.random.Generator | None = None,
+                 speed: tuple[float, float] = SPEED):  # fmt: skip
+        if not 0 < speed[0] <= speed[1] <= 1:
+            raise ValueError(f"expert speed range must satisfy 0 < lo <= hi <= 1, got {tuple(speed)}")
+        self.speed_range = (float(speed[0]), float(speed[1]))
         if isinstance(scenes, LayoutBatch):
             self.layout = scenes
         else:
@@ -142,7 +150,7 @@ class TabletopExpert:
                     getattr(self, key)[i, j] = ph[key]
             self.ptr[i] = 0
             self.block[i] = block
-            self.speed[i] = self.rng.uniform(0.65, 1.0)
+            self.speed[i] = self.rng.uniform(*self.speed_range)  # one draw either way: streams stay aligned
             self.retries[i] = 0
             self.failed[i] = False
 
@@ -395,9 +403,9 @@ class ExpertController:
     """
 
     def __init__(self, scenes: Sequence[str], noise: float = 0.0, seed: int = 0,
-                 rng: np.random.Generator | None = None):  # fmt: skip
+                 rng: np.random.Generator | None = None, speed: tuple[float, float] = SPEED):  # fmt: skip
         rng = rng if rng is not None else np.random.default_rng(seed)
-        self.expert = TabletopExpert(list(scenes), noise=noise, rng=rng)
+        self.expert = TabletopExpert(list(scenes), noise=noise, rng=rng, speed=speed)
 
     def begin(self, state: Mapping[str, np.ndarray], tasks: Sequence[str | None], mask: np.ndarray) -> None:
         self.expert.begin(state, tasks, mask)

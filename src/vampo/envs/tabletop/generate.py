@@ -17,6 +17,7 @@ import numpy as np
 
 from vampo.envs.protocol import GenerateSettings
 from vampo.envs.tabletop.chains import sample_chain
+from vampo.envs.tabletop.experts import SPEED
 from vampo.envs.tabletop.instructions import sample_instruction
 from vampo.envs.tabletop.rollout import run_expert_chains
 from vampo.envs.tabletop.scene import SCENES, sample_start_state
@@ -39,6 +40,9 @@ class TabletopGenerate(GenerateSettings):
     max_steps: int = 360  # per subtask, as in CALVIN's evaluation
     batch: int = 16  # chains executed together
     noise: float = 0.1  # expert action noise (std, in action units) so demonstrations vary
+    # Range of the experts' per-subtask speed limit; [1, 1] makes them Markovian (the action a function of the
+    # observed state, up to the noise), which the demo suite's data uses.
+    expert_speed: list[float] = field(default_factory=lambda: list(SPEED))
     paraphrases: str = "train"  # instruction set for the annotations: "train" or "eval"
     compress: bool = True  # np.savez_compressed per frame
 
@@ -51,6 +55,9 @@ class TabletopGenerate(GenerateSettings):
                 raise ValueError(f"{key} must be >= 1, got {getattr(self, key)}")
         if self.suite not in SUITES:
             raise ValueError(f"suite: unknown {self.suite!r} (known: {sorted(SUITES)})")
+        lo_hi = self.expert_speed
+        if len(lo_hi) != 2 or not 0 < lo_hi[0] <= lo_hi[1] <= 1:
+            raise ValueError(f"expert_speed must be [lo, hi] with 0 < lo <= hi <= 1, got {lo_hi}")
         if not self.noise >= 0:
             raise ValueError(f"noise must be >= 0, got {self.noise}")
         if self.paraphrases not in ("train", "eval"):
@@ -90,7 +97,7 @@ def generate_split(out: str | Path, cfg: TabletopGenerate, encoder: Any = None, 
                 chains.append(chain)
             results = run_expert_chains(scenes, starts, chains, rng, max_steps=cfg.max_steps, noise=cfg.noise,
                                         record=True, image_size=cfg.image_size, gripper_size=cfg.gripper_size,
-                                        depth=True)  # fmt: skip
+                                        depth=True, speed=tuple(cfg.expert_speed))  # fmt: skip
             completed = []
             for r in results:
                 if n_done >= cfg.episodes or r.completed == 0:

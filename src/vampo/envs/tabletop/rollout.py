@@ -11,7 +11,7 @@ import numpy as np
 from vampo.envs.chains import run_chains
 from vampo.envs.tabletop import scene as S
 from vampo.envs.tabletop.env import TabletopVecEnv
-from vampo.envs.tabletop.experts import ExpertController
+from vampo.envs.tabletop.experts import SPEED, ExpertController
 
 FRAME_KEYS = ("rgb_static", "rgb_gripper", "depth_static", "depth_gripper", "robot_obs", "scene_obs")
 
@@ -50,6 +50,7 @@ def run_expert_chains(
     image_size: int = 64,
     gripper_size: int = 32,
     depth: bool = True,
+    speed: tuple[float, float] = SPEED,
 ) -> list[ChainRollout]:
     """Execute every chain with the experts, all envs batched, through the evaluation's chain loop
     (`vampo.envs.chains.run_chains`); returns one `ChainRollout` per chain."""
@@ -57,8 +58,8 @@ def run_expert_chains(
     env = TabletopVecEnv(n, list(scenes), image_size, gripper_size, depth=depth and record, render=record)
     recorder = _Recorder() if record else None
     sequences = [(scenes[i], states[i], tuple(chains[i])) for i in range(n)]
-    out = run_chains(ExpertController(list(scenes), noise=noise, rng=rng), sequences, env, max_steps=max_steps,
-                     progress=False, observer=recorder)  # fmt: skip
+    ctrl = ExpertController(list(scenes), noise=noise, rng=rng, speed=speed)
+    out = run_chains(ctrl, sequences, env, max_steps=max_steps, progress=False, observer=recorder)
     results = []
     for r in out.chains:
         done_at = np.cumsum(r.steps[: r.completed]).tolist()  # an env is active from t = 0 until its chain ends
