@@ -337,7 +337,8 @@ def _protocol(cfg: DemoConfig, results: dict[str, dict[str, Any]]) -> str:
     if results["base"]["metric"] == "chains":
         scenes = "/".join(getattr(ev, "scenes", []))
         seen = set(getattr(ev, "scenes", [])) <= set(getattr(train, "scenes", []) or [])
-        where = f" on scene{'s' if len(scenes) > 1 else ''} {scenes} ({'seen' if seen else 'unseen'} in training)"
+        plural = "s" if len(scenes) > 1 else ""
+        where = f" on scene{plural} {scenes} ({'' if seen else 'not '}in the post-training data)"
         parts.append(f"evaluation: {results['base']['num_chains']} chains of {results['base']['chain_len']}"
                      f"{where if scenes else ''}")  # fmt: skip
     if cfg.evaluate.execute:
