@@ -38,6 +38,14 @@ def test_the_default_suite_keeps_the_chains():
     a, b = eval_sequences(12, 5, "D", seed=0), eval_sequences(12, 5, "D", seed=0, suite="all")
     assert [x[2] for x in a] == [x[2] for x in b]
     assert all(np.array_equal(x[1]["scene_obs"], y[1]["scene_obs"]) for x, y in zip(a, b, strict=True))
+    # the first chains of the evaluation list as the sampler drew them before suites existed (3d8ed29)
+    assert [x[2] for x in a[:4]] == [
+        ("turn_off_lightbulb", "close_drawer", "turn_off_led", "rotate_red_block_right", "lift_blue_block_slider"),
+        ("push_pink_block_left", "close_drawer", "open_drawer", "turn_off_led", "push_red_block_left"),
+        ("move_slider_left", "move_slider_right", "lift_blue_block_slider", "stack_block", "lift_pink_block_slider"),
+        ("rotate_pink_block_right", "move_slider_right", "turn_off_lightbulb", "lift_pink_block_table",
+         "place_in_slider"),
+    ]  # fmt: skip
 
 
 def test_experts_finish_fixture_chains():

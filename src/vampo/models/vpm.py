@@ -114,6 +114,21 @@ class SVDConditionedUNet(nn.Module):
         return self.unet(sample, c_noise, encoder_hidden_states=text, added_time_ids=ids, return_dict=False)[0]
 
 
+def meta_unet(path: Path) -> UNetSpatioTemporalConditionModel:
+    """The UNet of VPM folder `path` built on the meta device from `unet/config.json` (shapes only), checked."""
+    if not (path / "unet").is_dir():
+        raise FileNotFoundError(f"{path}: no unet/ folder (a VPM checkpoint holds unet/, vae/, {VAMPO_VPM_JSON})")
+    raw = read_json(path / "unet" / CONFIG)
+    if raw.get("_class_name") not in (None, "UNetSpatioTemporalConditionModel"):
+        raise ValueError(f"{path / 'unet' / CONFIG}: _class_name {raw['_class_name']!r} is not an SVD UNet")
+    try:
+        with torch.device("meta"):
+            return UNetSpatioTemporalConditionModel.from_config(raw)
+    except (TypeError, ValueError, KeyError, IndexError) as e:  # diffusers checks little; its errors name no file
+        problem = f"{type(e).__name__}: {e}"
+        raise ValueError(f"{path / 'unet' / CONFIG}: cannot build the UNet from it ({problem})") from e
+
+
 def stored_conditioning(
     path: Path, vae_sample_size: int | None = None, unet_num_frames: int | None = None
 ) -> ConditioningConfig:
@@ -281,17 +296,7 @@ class VideoPredictionModel(EDMDenoiser):
         path = Path(path)
         if not path.is_dir():
             raise FileNotFoundError(f"VPM checkpoint folder not found: {path}")
-        if not (path / "unet").is_dir():
-            raise FileNotFoundError(f"{path}: no unet/ folder (a VPM checkpoint holds unet/, vae/, {VAMPO_VPM_JSON})")
-        raw = read_json(path / "unet" / CONFIG)
-        if raw.get("_class_name") not in (None, "UNetSpatioTemporalConditionModel"):
-            raise ValueError(f"{path / 'unet' / CONFIG}: _class_name {raw['_class_name']!r} is not an SVD UNet")
-        try:
-            with torch.device("meta"):  # shapes only: the checkpoint's tensors become the weights (one host copy)
-                unet = UNetSpatioTemporalConditionModel.from_config(raw)
-        except (TypeError, ValueError, KeyError, IndexError) as e:  # diffusers checks little; its errors name no file
-            problem = f"{type(e).__name__}: {e}"
-            raise ValueError(f"{path / 'unet' / CONFIG}: cannot build the UNet from it ({problem})") from e
+        unet = meta_unet(path)  # the checkpoint's tensors become its weights below (one host copy)
         vae = load_vae(path / "vae", expected.vae if expected is not None else None) if with_vae else None
         if vae is not None:
             vae_cfg = vae_config_of(vae)

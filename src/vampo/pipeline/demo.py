@@ -335,12 +335,11 @@ def _protocol(cfg: DemoConfig, results: dict[str, dict[str, Any]]) -> str:
     if getattr(train, "scenes", None) and cfg.data is None:
         parts.append(f"post-training data: {train.episodes} episodes of scenes {'/'.join(train.scenes)}")
     if results["base"]["metric"] == "chains":
-        scenes = "/".join(getattr(ev, "scenes", []))
-        seen = set(getattr(ev, "scenes", [])) <= set(getattr(train, "scenes", []) or [])
-        plural = "s" if len(scenes) > 1 else ""
-        where = f" on scene{plural} {scenes} ({'' if seen else 'not '}in the post-training data)"
-        parts.append(f"evaluation: {results['base']['num_chains']} chains of {results['base']['chain_len']}"
-                     f"{where if scenes else ''}")  # fmt: skip
+        scenes = list(getattr(ev, "scenes", []))
+        seen = set(scenes) <= set(getattr(train, "scenes", []) or [])
+        where = (f" on scene{'s' if len(scenes) > 1 else ''} {'/'.join(scenes)} "
+                 f"({'' if seen else 'not '}in the post-training data)") if scenes else ""  # fmt: skip
+        parts.append(f"evaluation: {results['base']['num_chains']} chains of {results['base']['chain_len']}{where}")
     if cfg.evaluate.execute:
         parts.append(f"{cfg.evaluate.execute} actions of each chunk executed before re-planning")
     return "; ".join(parts)

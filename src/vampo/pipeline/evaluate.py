@@ -86,8 +86,11 @@ def check_config(cfg: EvaluateConfig, env: Environment) -> None:
         raise ValueError(f"evaluate config key 'record' must be >= 0, got {cfg.record}")
     if cfg.execute < 0:
         raise ValueError(f"evaluate config key 'execute' must be >= 0 (0: the whole chunk), got {cfg.execute}")
-    if cfg.feature_dtype not in ("fp32", "bf16"):
-        raise ValueError(f"evaluate config key 'feature_dtype' must be fp32 or bf16, got {cfg.feature_dtype!r}")
+    from vampo.eval.controller import FEATURE_DTYPES
+
+    if cfg.feature_dtype not in FEATURE_DTYPES:
+        raise ValueError(f"evaluate config key 'feature_dtype' must be one of {list(FEATURE_DTYPES)}, got "
+                         f"{cfg.feature_dtype!r}")  # fmt: skip
     if cfg.policy in REFERENCE_POLICIES and (cfg.execute or cfg.shuffle_features):
         raise ValueError(f"evaluate config keys 'execute' / 'shuffle_features' need a learned policy, not "
                          f"policy={cfg.policy}")  # fmt: skip

@@ -270,23 +270,12 @@ class _VPMSource:
 
 def _vpm_from_folder(path: Path) -> _VPMSource:
     """A VPM folder's configs (unet/config.json, vae/config.json, vampo_vpm.json), checked as loading checks them."""
-    from diffusers import UNetSpatioTemporalConditionModel
-
     from vampo.models.checkpoint import CONFIG, read_json
     from vampo.models.presets import SVD_VPM, VPMConfig
     from vampo.models.vae import vae_config_from_json
-    from vampo.models.vpm import stored_conditioning, unet_config_of
+    from vampo.models.vpm import meta_unet, stored_conditioning, unet_config_of
 
-    if not (path / "unet").is_dir():
-        raise FileNotFoundError(f"{path}: no unet/ folder (a VPM checkpoint holds unet/, vae/, vampo_vpm.json)")
-    raw = read_json(path / "unet" / CONFIG)
-    if raw.get("_class_name") not in (None, "UNetSpatioTemporalConditionModel"):
-        raise ValueError(f"{path / 'unet' / CONFIG}: _class_name {raw['_class_name']!r} is not an SVD UNet")
-    try:
-        with _meta():
-            unet = UNetSpatioTemporalConditionModel.from_config(raw)
-    except (TypeError, ValueError, KeyError, IndexError) as e:
-        raise ValueError(f"{path / 'unet' / CONFIG}: cannot build the UNet from it ({type(e).__name__}: {e})") from e
+    unet = meta_unet(path)
     vae_json = path / "vae" / CONFIG
     vae_cfg = vae_config_from_json(read_json(vae_json), str(vae_json)) if vae_json.is_file() else SVD_VPM.vae
     cond = stored_conditioning(path, vae_cfg.sample_size, unet.config.num_frames)
