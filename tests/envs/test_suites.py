@@ -77,3 +77,37 @@ def test_markovian_experts_keep_full_speed_and_the_random_stream():
         TabletopGenerate(expert_speed=[0.5]).validate()
     with pytest.raises(ValueError, match="speed range"):
         TabletopExpert("A", speed=(0.0, 1.0))
+
+
+def test_paraphrases_train_tells_the_policy_a_training_sentence():
+    """`env.paraphrases=train` (a diagnostic) hands the policy a training paraphrase instead of the unseen one."""
+    from vampo.envs.tabletop.environment import ENV
+    from vampo.envs.tabletop.instructions import instructions
+
+    told: dict[str, list[str]] = {}
+
+    class Idle:
+        def __init__(self, n, instruction):
+            self.n, self.instruction = n, instruction
+
+        def begin(self, state, tasks, mask):
+            told.setdefault(self.key, []).extend(self.instruction(tasks[i]) for i in np.flatnonzero(mask))
+
+        def act(self, obs, state, mask):
+            return np.zeros((self.n, 1, 7), np.float32)
+
+    for split in ("eval", "train"):
+        settings = TabletopEval(num_chains=2, chain_len=1, max_steps=2, suite="fixtures", paraphrases=split)
+
+        def factory(n, instruction, split=split):
+            ctrl = Idle(n, instruction)
+            ctrl.key = split
+            return ctrl
+
+        ENV.evaluate(settings, factory, seed=0, progress=False)
+        tasks = [s[2][0] for s in eval_sequences(2, 1, ["D"], seed=0, suite="fixtures")]
+        assert told[split] == [instructions(t, split)[0] for t in tasks]
+        assert ENV.start_observations(settings, 2)[1] == told[split]
+    assert told["eval"] != told["train"]
+    with pytest.raises(ValueError, match="env.paraphrases must be 'train' or 'eval', got 'test'"):
+        TabletopEval(paraphrases="test").validate()

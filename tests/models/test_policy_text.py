@@ -158,3 +158,25 @@ def test_pooled_policy_acts_and_round_trips(tmp_path, tiny_vpm):
     assert torch.equal(a, back.predict_actions(_obs(2), lang, torch.Generator().manual_seed(1)))
     with pytest.raises(ValueError, match="feature_pool: expected 1, found 4"):
         VideoActionPolicy.from_pretrained(tmp_path / "policy", expected=TINY_POLICY)
+
+
+def test_coarse_policy_reads_two_by_two_cells(tmp_path, tiny_vpm):
+    """`tiny_coarse`: 2 cameras × 2 × 2 cells = 8 tokens per frame, each the mean of an 8 × 8 block of the map."""
+    from vampo.models.presets import TINY_COARSE_POLICY, policy_preset
+
+    assert policy_preset("tiny_coarse") is TINY_COARSE_POLICY
+    policy = VideoActionPolicy(tiny_vpm, TINY_COARSE_POLICY).eval()
+    fine = VideoActionPolicy(tiny_vpm, replace(TINY_COARSE_POLICY, feature_pool=1,
+                             video_former=replace(TINY_COARSE_POLICY.video_former, num_tokens=512))).eval()  # fmt: skip
+    tokens, _ = policy.text(torch.randn(2, 384))
+    first = [torch.randn(2, 4, 16, 16)] * 2
+    feats = policy.features(first, tokens, torch.Generator().manual_seed(0))
+    full = fine.features(first, tokens, torch.Generator().manual_seed(0))  # (2, 8, 2·16·16, 96), the same x_T
+    assert feats.shape == (2, 8, 8, 96)
+    block = full[:, :, 256:].reshape(2, 8, 16, 16, 96)[:, :, 8:, :8].mean((2, 3))  # gripper camera, lower-left cell
+    torch.testing.assert_close(feats[:, :, 4 + 2], block, rtol=1e-5, atol=1e-5)
+    policy.save_pretrained(tmp_path / "policy")
+    back = VideoActionPolicy.from_pretrained(tmp_path / "policy", expected=TINY_COARSE_POLICY)
+    lang = torch.randn(2, 384)
+    a = policy.predict_actions(_obs(2), lang, torch.Generator().manual_seed(1))
+    assert torch.equal(a, back.predict_actions(_obs(2), lang, torch.Generator().manual_seed(1)))

@@ -73,6 +73,11 @@ def test_feature_cache_matches_the_vpm_and_init_copies_the_heads(tmp_path):
     torch.testing.assert_close(cache.tokens[3:].float(), want, rtol=1e-2, atol=1e-3)
     torch.testing.assert_close(cache.actions[3:], actions)
     torch.testing.assert_close(cache.proprio[3:], proprio)  # robot_obs of the same windows
+    # feature_dtype bf16: the VPM's first step under bfloat16 autocast, as `vampo evaluate feature_dtype=bf16` acts
+    half = extract_features(policy, ds, list(range(5)), batch_size=3, seed=7, progress=False, autocast=torch.bfloat16)
+    want16 = policy.features(first, tokens, torch.Generator().manual_seed(7 * 1_000_003 + 3), torch.bfloat16)
+    torch.testing.assert_close(half.tokens[3:].float(), want16, rtol=1e-2, atol=1e-3)
+    assert not torch.equal(half.tokens, cache.tokens)  # it is another dtype's arithmetic, not the fp32 features
 
     loop = dict(batch_size=2, log_every=1, checkpoint_every=1, device="cpu", tensorboard=False, threads=1)
     base = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2,
@@ -87,6 +92,9 @@ def test_feature_cache_matches_the_vpm_and_init_copies_the_heads(tmp_path):
     torch.testing.assert_close(fresh2.proprio_mean, robot[[0, 2]].mean(0).float())
     with pytest.raises(ValueError, match="window_stride"):
         train_agm(replace(base, window_stride=0), tmp_path / "z", progress=False)
+    with pytest.raises(ValueError, match="'feature_dtype' must be one of \\['fp32', 'bf16'\\], got 'fp16'"):
+        train_agm(replace(base, feature_dtype="fp16"), tmp_path / "z", progress=False)
+    train_agm(replace(base, feature_dtype="bf16", loop=LoopConfig(steps=1, **loop)), tmp_path / "h", progress=False)
     # lr 1e-30: the run's heads are those it started from (up to 1e-30 steps).
     again = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, max_windows=3,
                            init=str(tmp_path / "a" / "policy"), binarize_gripper=False,
@@ -145,3 +153,49 @@ def test_proprio_false_trains_a_head_without_proprioception(tmp_path):
     assert policy.predict_actions(obs, np.zeros((2, 384), np.float32)).shape == (2, 10, 7)
     with pytest.raises(ValueError, match="'proprio'.*differs from init"):
         train_agm(replace(cfg, proprio=True, init=str(tmp_path / "a" / "policy")), tmp_path / "b")
+
+
+def test_feature_file_is_reused_only_for_the_same_extraction(tmp_path, monkeypatch, caplog):
+    """`feature_file`: a second head on the same VPM, cache, windows and seed reads the stored features; another
+    seed (another x_T per window) extracts them again."""
+    import vampo.pipeline.train_agm as stage
+
+    vpm_and_cache(tmp_path, 6)
+    loop = LoopConfig(steps=1, batch_size=2, log_every=1, checkpoint_every=10, device="cpu", tensorboard=False,
+                      threads=1)  # fmt: skip
+    file = tmp_path / "feats" / "f.safetensors"
+    base = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, loop=loop,
+                          feature_file=str(file))  # fmt: skip
+    calls = []
+    real = stage.extract_features
+    monkeypatch.setattr(stage, "extract_features", lambda *a, **k: calls.append(1) or real(*a, **k))
+    m1 = train_agm(base, tmp_path / "a", progress=False)
+    assert file.is_file() and len(calls) == 1
+    m2 = train_agm(replace(base, proprio=False), tmp_path / "b", progress=False)  # another head, the same features
+    assert len(calls) == 1
+    m3 = train_agm(base, tmp_path / "c2", progress=False)
+    assert len(calls) == 1 and m3["loss"] == m1["loss"]  # read back bit for bit: the same run's loss
+    assert not VideoActionPolicy.from_pretrained(tmp_path / "b" / "policy").uses_proprio and "loss" in m2
+    with caplog.at_level("WARNING"):
+        train_agm(replace(base, loop=replace(loop, seed=1)), tmp_path / "d", progress=False)
+    assert len(calls) == 2 and "['seed']" in caplog.text
+    with pytest.raises(ValueError, match="'feature_file' keeps the feature cache on disk: it needs feature_cache"):
+        train_agm(replace(base, feature_cache=False), tmp_path / "e", progress=False)
+
+
+def test_one_frame_cache_trains_the_agm_and_no_vpm(tmp_path):
+    """`vampo encode num_frames=1` (the AGM reads only a window's first frame) feeds train-agm; the VPM stages,
+    which learn clips, refuse it by name."""
+    from vampo.pipeline.post_train import PostTrainConfig, post_train
+    from vampo.pipeline.pretrain_vpm import PretrainVPMConfig, pretrain_vpm
+
+    vpm_and_cache(tmp_path, 4, num_frames=1)
+    loop = LoopConfig(steps=1, batch_size=2, log_every=1, checkpoint_every=10, device="cpu", tensorboard=False,
+                      threads=1)  # fmt: skip
+    assert "loss" in train_agm(TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2,
+                                              loop=loop), tmp_path / "a", progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match=r"pretrain-vpm: the latent cache .*/c holds windows of 1 frame"):
+        pretrain_vpm(PretrainVPMConfig(init=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, loop=loop),
+                     tmp_path / "v")
+    with pytest.raises(ValueError, match="post-train: the latent cache .* holds windows of 1 frame"):
+        post_train(PostTrainConfig(latents=str(tmp_path / "c"), heldout_latents=str(tmp_path / "c")), tmp_path / "p")

@@ -380,7 +380,20 @@ VPP_POLICY = PolicyConfig(
 )
 
 VPM_PRESETS: dict[str, VPMConfig] = {"tiny": TINY_VPM, "svd": SVD_VPM}
-POLICY_PRESETS: dict[str, PolicyConfig] = {"tiny": TINY_POLICY, "tiny_pooled": TINY_POOLED_POLICY, "vpp": VPP_POLICY}
+# TINY_POLICY reading 2 × 2-pooled maps (8 feature tokens per frame), 4× cheaper per sample than tiny_pooled. An
+# MLP on frozen first-step features predicts held-out chunks better from 2 × 2 cells than from 4 × 4
+# (experiments/feature_probe.py), yet an AGM on them acts worse on the demo suite: 6 % of first subtasks after
+# 2000 steps on 26 k windows, against 19 % for tiny_pooled after 4000 on 13 k (docs/results.md, "The demo
+# suite"). Kept as that measured ablation, not a recommendation.
+TINY_COARSE_POLICY = dataclasses.replace(
+    TINY_POLICY,
+    video_former=dataclasses.replace(TINY_POLICY.video_former, num_tokens=2 * (TINY_VPM.feature_size // 8) ** 2),
+    feature_pool=8,
+)
+
+POLICY_PRESETS: dict[str, PolicyConfig] = {
+    "tiny": TINY_POLICY, "tiny_pooled": TINY_POOLED_POLICY, "tiny_coarse": TINY_COARSE_POLICY, "vpp": VPP_POLICY,
+}  # fmt: skip
 
 
 def vpm_preset(name: str) -> VPMConfig:
@@ -391,7 +404,7 @@ def vpm_preset(name: str) -> VPMConfig:
 
 
 def policy_preset(name: str) -> PolicyConfig:
-    """The Video Former + AGM preset called `name` (tiny, vpp)."""
+    """The Video Former + AGM preset called `name` (`POLICY_PRESETS`)."""
     if name not in POLICY_PRESETS:
         raise ValueError(f"unknown policy preset {name!r}; known: {sorted(POLICY_PRESETS)}")
     return POLICY_PRESETS[name]

@@ -35,3 +35,11 @@ def open_cache(cfg: CacheStageConfig, stage: str, dataset: Any = None) -> tuple[
     dataset = dataset if dataset is not None else open_latents(cfg.latents, stage)
     train_n, eval_ds, held = split_heldout(dataset, cfg.heldout_latents, cfg.heldout)
     return dataset, train_n, eval_ds, held
+
+
+def require_clips(dataset: Any, stage: str, path: str | None) -> None:
+    """A VPM stage learns clips: refuse a cache of one-frame windows (`vampo encode num_frames=1`, an AGM-only cache)
+    instead of training a video model on stills."""
+    if len(dataset) and int(dataset[0]["latents"].shape[0]) < 2:
+        raise ValueError(f"{stage}: the latent cache {path} holds windows of 1 frame (encoded with num_frames=1, "
+                         "for train-agm only); the VPM learns clips: encode with num_frames >= 2")  # fmt: skip

@@ -37,7 +37,8 @@ class EncodeConfig:
     # Frame side the VAE encodes; 0 = the conditioning of the VPM/policy folder `vae` names (`cond.image_size`,
     # VPP's 256 for a plain SVD/VPP pipeline folder). A bare VAE folder needs it set.
     image_size: int = 0
-    # Frames per window F (the VPM's clip length) and the stride between them.
+    # Frames per window F (the VPM's clip length) and the stride between them. `train-agm` reads only a window's
+    # first frame (its features come from the VPM's first step), so num_frames=1 makes an AGM-only cache F× cheaper.
     num_frames: int = 8
     frame_stride: int = 1
     # Action chunk K stored with each window (the AGM's target).

@@ -129,7 +129,11 @@ def _open_latent_cache(path: str) -> Any:
             f"post-train config key 'latents' = {path!r}: the latent cache reader vampo.data.latents is not "
             "available in this install"
         ) from e
-    return latent_cache.LatentDataset(path)
+    from vampo.pipeline.cache_stage import require_clips
+
+    dataset = latent_cache.LatentDataset(path)
+    require_clips(dataset, "post-train", path)
+    return dataset
 
 
 class _Subset(torch.utils.data.Dataset):

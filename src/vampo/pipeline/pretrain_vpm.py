@@ -26,7 +26,7 @@ from vampo.models.presets import vpm_preset
 from vampo.models.text import cond_from_batch
 from vampo.models.vae import load_vae, vae_config_of
 from vampo.models.vpm import VideoPredictionModel
-from vampo.pipeline.cache_stage import CacheStageConfig, open_cache
+from vampo.pipeline.cache_stage import CacheStageConfig, open_cache, require_clips
 from vampo.rl.rollout import chunked
 from vampo.train import LoopConfig, Trainer, sample_indices
 from vampo.train.stage import stage_run
@@ -160,6 +160,7 @@ def pretrain_vpm(cfg: PretrainVPMConfig, out: str | Path, resume: bool = False, 
     if not 0 <= cfg.text_dropout <= 1:
         raise ValueError(f"pretrain-vpm config key 'text_dropout' must be in [0, 1], got {cfg.text_dropout}")
     dataset, train_n, eval_ds, held = open_cache(cfg, "pretrain-vpm", dataset)
+    require_clips(dataset, "pretrain-vpm", cfg.latents)
     with stage_run(out, STAGE, cfg, cfg.loop, resume) as sr:
         device = sr.device
         windows = sr.shard(range(train_n))  # this rank's training windows

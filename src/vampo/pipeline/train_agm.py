@@ -11,6 +11,8 @@ Runs in the training chassis (`vampo.train`): OUT/run.json, config.yaml, metrics
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -20,6 +22,7 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 from tqdm.auto import tqdm
 
+from vampo.eval.controller import FEATURE_DTYPES
 from vampo.models.policy import VideoActionPolicy, load_goal_encoder
 from vampo.models.presets import policy_preset
 from vampo.models.vpm import VideoPredictionModel
@@ -40,8 +43,8 @@ class TrainAGMConfig(CacheStageConfig):
 
     # Diffusers-layout VPM folder (from `vampo pretrain-vpm` or GRPO post-training).
     vpm: str = ""
-    # Policy (Video Former + AGM) preset: tiny, tiny_pooled, vpp. None = `tiny` for a fresh init, and the stored
-    # architecture of `init` when fine-tuning (given with `init`, it must match that folder's config).
+    # Policy (Video Former + AGM) preset: tiny, tiny_pooled, tiny_coarse, vpp. None = `tiny` for a fresh init, and
+    # the stored architecture of `init` when fine-tuning (given with `init`, it must match that folder's config).
     policy: str | None = None
     # Copy the VPM into OUT/policy/vpm (a self-contained policy folder; turn off at SVD scale).
     save_vpm: bool = True
@@ -49,6 +52,15 @@ class TrainAGMConfig(CacheStageConfig):
     # frozen VPM every step: at tiny scale the VPM forward is 5× the cost of the Video Former + AGM step. The
     # cache is N·F·tokens·C fp16 in RAM (1746 tiny windows: 1.4 GB unpooled, 85 MB pooled): off at SVD scale.
     feature_cache: bool = True
+    # The dtype the frozen VPM's first step runs in when features are extracted: "bf16" (autocast) is 1.7× faster
+    # on a CPU with bf16 units, features within 0.4 % of fp32; evaluate the policy with the same `feature_dtype`.
+    feature_dtype: str = "fp32"
+    # A .safetensors file the feature cache is kept in (None: RAM only). It is reused when its recorded key — the
+    # VPM's weights, the latent cache, the windows, the seed, the batch, the dtype and the policy's pooling — is
+    # this run's, and (re)written otherwise: training another head on the same VPM and cache (a proprio=false
+    # variant, a recipe change) then skips the extraction (21 min for 26 k tiny windows on 2 cores). One file per
+    # rank under torchrun (`.rankN` before the suffix).
+    feature_file: str | None = None
     # Train on the first N windows of `latents` only (0 = all); the demo's AGM retrain uses a subset.
     max_windows: int = 0
     # Train on every k-th of those windows. Cached windows start every 4 frames and overlap by 7 of 8, so a
@@ -116,9 +128,10 @@ def extract_features(
     batch_size: int,
     seed: int,
     progress: bool = True,
+    autocast: torch.dtype | None = None,
 ) -> FeatureCache:
     """Features of windows `indices` (cache row r = window indices[r]); the batch at row i is drawn with
-    generator seed (seed, i): the same cache on every run."""
+    generator seed (seed, i): the same cache on every run. `autocast`: the VPM's dtype (None: fp32)."""
     if not indices:
         raise ValueError("extract_features got no windows to extract")
     device = policy._device()
@@ -129,7 +142,7 @@ def extract_features(
         items = [dataset[j] for j in indices[i : i + batch_size]]
         first, tokens, goal, actions, proprio = _inputs(policy, items, device)
         g = torch.Generator(device=device).manual_seed(seed * 1_000_003 + i)
-        feats = policy.features(first, tokens, g)  # (b, F, T, C)
+        feats = policy.features(first, tokens, g, autocast)  # (b, F, T, C)
         if toks is None:
             toks = torch.empty((len(indices), *feats.shape[1:]), dtype=torch.float16)
         toks[i : i + len(items)] = feats.to("cpu", torch.float16)
@@ -139,6 +152,66 @@ def extract_features(
             props.append(proprio.cpu())
     assert toks is not None  # indices is non-empty
     return FeatureCache(toks, torch.cat(goals), torch.cat(acts), torch.cat(props) if props else None)
+
+
+def _rank_file(path: Path, info) -> Path:
+    return path if info.world_size == 1 else path.with_name(f"{path.stem}.rank{info.rank}{path.suffix}")
+
+
+def feature_key(cfg: TrainAGMConfig, policy: VideoActionPolicy, windows: list[int]) -> dict[str, str]:
+    """What a stored feature cache must have been extracted from to be reused: sha256 of the frozen weights (the
+    VPM, text and goal encoders: all but the heads), the latent cache (its folder and meta.json), the window list,
+    and the settings that change a feature."""
+    h = hashlib.sha256()
+    for name, t in sorted(policy.state_dict().items()):
+        if name.startswith(("video_former.", "agm.")):  # the heads being trained do not make the features
+            continue
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    latents = Path(cfg.latents).resolve()
+    meta = (latents / "meta.json").read_bytes() if (latents / "meta.json").is_file() else b""
+    return {
+        "frozen_sha256": h.hexdigest(),
+        "latents": str(latents),
+        "latents_meta_sha256": hashlib.sha256(meta).hexdigest(),
+        "windows_sha256": hashlib.sha256(json.dumps(windows).encode()).hexdigest(),
+        "seed": str(cfg.loop.seed),
+        "batch_size": str(cfg.loop.batch_size),  # the x_T of a window depends on its batch (extract_features)
+        "feature_dtype": cfg.feature_dtype,
+        "feature_pool": str(policy.cfg.feature_pool),
+        "num_frames": str(policy.cfg.video_former.num_frames),
+        "cameras": ",".join(policy.cfg.cameras),
+    }
+
+
+def load_feature_file(path: Path, key: dict[str, str]) -> FeatureCache | None:
+    """The cache stored at `path` if it was extracted under `key`, else None (and why, in the log)."""
+    if not path.is_file():
+        return None
+    from safetensors import safe_open
+
+    with safe_open(str(path), "pt") as f:
+        stored = f.metadata() or {}
+        if stored != key:
+            changed = sorted(k for k in key.keys() | stored.keys() if key.get(k) != stored.get(k))
+            log.warning("feature_file %s was extracted under other %s; extracting again", path, changed)
+            return None
+        t = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open has no __iter__)
+    log.info("features of %d windows read from %s", t["tokens"].shape[0], path)
+    return FeatureCache(t["tokens"], t["goal"], t["actions"], t.get("proprio"))
+
+
+def save_feature_file(path: Path, cache: FeatureCache, key: dict[str, str]) -> None:
+    """Write `cache` with its key as metadata (to a temporary name first: a killed run leaves no half file)."""
+    from safetensors.torch import save_file
+
+    items = {"tokens": cache.tokens, "goal": cache.goal, "actions": cache.actions}
+    if cache.proprio is not None:
+        items["proprio"] = cache.proprio
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file({k: v.contiguous() for k, v in items.items()}, str(tmp), metadata=key)
+    tmp.replace(path)
 
 
 @torch.no_grad()
@@ -225,6 +298,12 @@ def train_agm(
         raise ValueError(f"train-agm config key 'max_windows' must be >= 0, got {cfg.max_windows}")
     if cfg.window_stride < 1:
         raise ValueError(f"train-agm config key 'window_stride' must be >= 1, got {cfg.window_stride}")
+    if cfg.feature_file is not None and not cfg.feature_cache:
+        raise ValueError("train-agm config key 'feature_file' keeps the feature cache on disk: it needs "
+                         "feature_cache=true")  # fmt: skip
+    if cfg.feature_dtype not in FEATURE_DTYPES:
+        raise ValueError(f"train-agm config key 'feature_dtype' must be one of {list(FEATURE_DTYPES)}, "
+                         f"got {cfg.feature_dtype!r}")  # fmt: skip
     dataset, train_n, eval_ds, held = open_cache(cfg, "train-agm", dataset)
     if cfg.max_windows:
         train_n = min(train_n, cfg.max_windows)
@@ -238,8 +317,14 @@ def train_agm(
         heads = _Heads(policy)
         cache = None
         if cfg.feature_cache:
-            cache = extract_features(policy, dataset, windows, cfg.loop.batch_size, cfg.loop.seed,
-                                     progress and sr.info.is_main)  # fmt: skip
+            file = None if cfg.feature_file is None else _rank_file(Path(cfg.feature_file), sr.info)
+            key = None if file is None else feature_key(cfg, policy, windows)
+            cache = None if file is None else load_feature_file(file, key)
+            if cache is None:
+                cache = extract_features(policy, dataset, windows, cfg.loop.batch_size, cfg.loop.seed,
+                                         progress and sr.info.is_main, FEATURE_DTYPES[cfg.feature_dtype])  # fmt: skip
+                if file is not None:
+                    save_feature_file(file, cache, key)
         if policy.uses_proprio and cfg.init is None:  # a fresh head standardises proprioception by its own data
             # all training windows (not this rank's share), so the statistics do not depend on the world size
             own = cache is not None and len(windows) == len(train_idx)

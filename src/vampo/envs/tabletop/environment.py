@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,9 @@ class TabletopEval(EvalSettings):
     # Frame sizes of the env cameras (the tiny policy's VAE resizes to its own input size).
     image_size: int = 64
     gripper_size: int = 32
+    # Which paraphrase a policy is told: "eval" (CALVIN's protocol: a sentence never seen in training) or "train"
+    # (a diagnostic: does the policy fail on unseen sentences, or on the task itself?).
+    paraphrases: str = "eval"
 
     def validate(self) -> None:
         for key in ("num_chains", "chain_len", "max_steps", "batch", "image_size", "gripper_size"):
@@ -48,13 +52,16 @@ class TabletopEval(EvalSettings):
             raise ValueError(f"env.scenes: unknown {bad} (known: {sorted(SCENES)})")
         if self.suite not in SUITES:
             raise ValueError(f"env.suite: unknown {self.suite!r} (known: {sorted(SUITES)})")
+        if self.paraphrases not in ("train", "eval"):
+            raise ValueError(f"env.paraphrases must be 'train' or 'eval', got {self.paraphrases!r}")
 
 
-def eval_instruction(task: str) -> str:
-    """What a learned policy is told for `task`: the first evaluation paraphrase (kept apart from training's)."""
+def eval_instruction(task: str, paraphrases: str = "eval") -> str:
+    """What a learned policy is told for `task`: the first paraphrase of the "eval" set (kept apart from training's)
+    or, as a diagnostic, of the "train" set."""
     from vampo.envs.tabletop.instructions import instructions
 
-    return instructions(task, "eval")[0]
+    return instructions(task, paraphrases)[0]
 
 
 class Tabletop:
@@ -80,7 +87,7 @@ class Tabletop:
             elif policy == "random":
                 ctrl = RandomController(len(part), seed=seed)
             else:
-                ctrl = policy(len(part), eval_instruction)
+                ctrl = policy(len(part), partial(eval_instruction, paraphrases=settings.paraphrases))
             env = TabletopVecEnv.for_sequences(part, settings.image_size, settings.gripper_size)
             tally.add(run_chains(ctrl, part, env, settings.max_steps, record=tally.videos_wanted, progress=progress))
         return tally.outcome(settings.chain_len)
@@ -98,7 +105,7 @@ class Tabletop:
         env = TabletopVecEnv.for_sequences(seqs, settings.image_size, settings.gripper_size)
         states = {k: np.stack([np.asarray(st[k]) for _, st, _ in seqs]) for k in ("robot_obs", "scene_obs")}
         obs = env.reset(states=states)
-        return dict(obs), [eval_instruction(chain[0]) for _, _, chain in seqs]
+        return dict(obs), [eval_instruction(chain[0], settings.paraphrases) for _, _, chain in seqs]
 
 
 ENV = Tabletop()
