@@ -87,24 +87,18 @@ def test_paraphrases_train_tells_the_policy_a_training_sentence():
     told: dict[str, list[str]] = {}
 
     class Idle:
-        def __init__(self, n, instruction):
-            self.n, self.instruction = n, instruction
+        def __init__(self, n, instruction, split):
+            self.n, self.instruction, self.split = n, instruction, split
 
         def begin(self, state, tasks, mask):
-            told.setdefault(self.key, []).extend(self.instruction(tasks[i]) for i in np.flatnonzero(mask))
+            told.setdefault(self.split, []).extend(self.instruction(tasks[i]) for i in np.flatnonzero(mask))
 
         def act(self, obs, state, mask):
             return np.zeros((self.n, 1, 7), np.float32)
 
     for split in ("eval", "train"):
         settings = TabletopEval(num_chains=2, chain_len=1, max_steps=2, suite="fixtures", paraphrases=split)
-
-        def factory(n, instruction, split=split):
-            ctrl = Idle(n, instruction)
-            ctrl.key = split
-            return ctrl
-
-        ENV.evaluate(settings, factory, seed=0, progress=False)
+        ENV.evaluate(settings, lambda n, instruction, split=split: Idle(n, instruction, split), seed=0, progress=False)
         tasks = [s[2][0] for s in eval_sequences(2, 1, ["D"], seed=0, suite="fixtures")]
         assert told[split] == [instructions(t, split)[0] for t in tasks]
         assert ENV.start_observations(settings, 2)[1] == told[split]

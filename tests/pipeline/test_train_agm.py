@@ -186,6 +186,8 @@ def test_feature_file_is_reused_only_for_the_same_extraction(tmp_path, monkeypat
 def test_one_frame_cache_trains_the_agm_and_no_vpm(tmp_path):
     """`vampo encode num_frames=1` (the AGM reads only a window's first frame) feeds train-agm; the VPM stages,
     which learn clips, refuse it by name."""
+    import re
+
     from vampo.pipeline.post_train import PostTrainConfig, post_train
     from vampo.pipeline.pretrain_vpm import PretrainVPMConfig, pretrain_vpm
 
@@ -197,5 +199,9 @@ def test_one_frame_cache_trains_the_agm_and_no_vpm(tmp_path):
     with pytest.raises(ValueError, match=r"pretrain-vpm: the latent cache .*/c holds windows of 1 frame"):
         pretrain_vpm(PretrainVPMConfig(init=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, loop=loop),
                      tmp_path / "v")
+    vpm_and_cache(tmp_path / "clips", 4)  # a clip cache beside it, the one-frame cache as its held-out part
+    with pytest.raises(ValueError, match=re.escape(f"pretrain-vpm: the latent cache {tmp_path / 'c'} holds windows")):
+        pretrain_vpm(PretrainVPMConfig(init=str(tmp_path / "vpm"), latents=str(tmp_path / "clips" / "c"),
+                                       heldout_latents=str(tmp_path / "c"), heldout=2, loop=loop), tmp_path / "w")
     with pytest.raises(ValueError, match="post-train: the latent cache .* holds windows of 1 frame"):
         post_train(PostTrainConfig(latents=str(tmp_path / "c"), heldout_latents=str(tmp_path / "c")), tmp_path / "p")

@@ -161,6 +161,8 @@ def pretrain_vpm(cfg: PretrainVPMConfig, out: str | Path, resume: bool = False, 
         raise ValueError(f"pretrain-vpm config key 'text_dropout' must be in [0, 1], got {cfg.text_dropout}")
     dataset, train_n, eval_ds, held = open_cache(cfg, "pretrain-vpm", dataset)
     require_clips(dataset, "pretrain-vpm", cfg.latents)
+    if cfg.heldout_latents:
+        require_clips(eval_ds, "pretrain-vpm", cfg.heldout_latents)
     with stage_run(out, STAGE, cfg, cfg.loop, resume) as sr:
         device = sr.device
         windows = sr.shard(range(train_n))  # this rank's training windows

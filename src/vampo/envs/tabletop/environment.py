@@ -13,6 +13,7 @@ from vampo.envs.chains import ChainTally, run_chains
 from vampo.envs.protocol import EvalOutcome, EvalSettings, PolicyFactory, RandomController
 from vampo.envs.tabletop.experts import ExpertController
 from vampo.envs.tabletop.generate import TabletopGenerate, generate_split
+from vampo.envs.tabletop.instructions import eval_instruction
 from vampo.envs.tabletop.scene import SCENES
 from vampo.envs.tabletop.tasks import SUITES
 
@@ -54,14 +55,6 @@ class TabletopEval(EvalSettings):
             raise ValueError(f"env.suite: unknown {self.suite!r} (known: {sorted(SUITES)})")
         if self.paraphrases not in ("train", "eval"):
             raise ValueError(f"env.paraphrases must be 'train' or 'eval', got {self.paraphrases!r}")
-
-
-def eval_instruction(task: str, paraphrases: str = "eval") -> str:
-    """What a learned policy is told for `task`: the first paraphrase of the "eval" set (kept apart from training's)
-    or, as a diagnostic, of the "train" set."""
-    from vampo.envs.tabletop.instructions import instructions
-
-    return instructions(task, paraphrases)[0]
 
 
 class Tabletop:

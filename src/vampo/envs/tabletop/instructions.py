@@ -173,6 +173,7 @@ def sample_instruction(task: str, rng: np.random.Generator, split: str = "train"
     return options[int(rng.integers(len(options)))]
 
 
-def eval_instruction(task: str) -> str:
-    """The fixed evaluation instruction of a task (CALVIN evaluates with one unseen sentence per task)."""
-    return instructions(task, "eval")[0]
+def eval_instruction(task: str, paraphrases: str = "eval") -> str:
+    """The fixed instruction a policy is told for a task: the first of its "eval" paraphrases (CALVIN evaluates with
+    one unseen sentence per task) or, as a diagnostic (`env.paraphrases=train`), of its training ones."""
+    return instructions(task, paraphrases)[0]
