@@ -171,7 +171,8 @@ def test_legacy_keys_may_be_absent_and_mean_the_old_behaviour(caplog):
     assert LEGACY_OPTIONAL == {
         VideoFormerConfig: {"num_tokens", "arch"},
         PolicyConfig: {"goal"},
-        AGMConfig: {"proprio_dim", "arch", "schedule", "sigma_density", "attn_dropout", "resid_dropout", "mlp_dropout"},
+        AGMConfig: {"proprio_dim", "arch", "schedule", "sigma_density", "attn_dropout", "resid_dropout", "mlp_dropout",
+                    "p_mean", "p_std"},
     }
     agm = config_to_dict(AGMConfig())
     for k in LEGACY_OPTIONAL[AGMConfig]:

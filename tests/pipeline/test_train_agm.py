@@ -155,6 +155,40 @@ def test_proprio_false_trains_a_head_without_proprioception(tmp_path):
         train_agm(replace(cfg, proprio=True, init=str(tmp_path / "a" / "policy")), tmp_path / "b")
 
 
+def test_sigma_density_keys_train_and_store_the_head_s_density(tmp_path):
+    """`sigma_p_mean` / `sigma_p_std`: a fresh head trains with ln σ ~ N(μ, s²) and stores it; a fine-tune keeps it."""
+    from vampo.config import load_config
+    from vampo.pipeline.train_agm import STAGE
+
+    vpm_and_cache(tmp_path, 4)
+    loop = LoopConfig(steps=1, batch_size=2, log_every=1, checkpoint_every=10, device="cpu", tensorboard=False,
+                      threads=1)  # fmt: skip
+    cfg = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=0, sigma_p_mean=0.5,
+                         sigma_p_std=0.25, loop=loop)  # fmt: skip
+    train_agm(cfg, tmp_path / "a")
+    policy = VideoActionPolicy.from_pretrained(tmp_path / "a" / "policy")
+    assert (policy.cfg.agm.p_mean, policy.cfg.agm.p_std) == (0.5, 0.25)
+    ln = policy.agm.training_sigmas(20_000, torch.Generator().manual_seed(0), "cpu").log()
+    assert abs(float(ln.mean()) - 0.5) < 0.01 and abs(float(ln.std()) - 0.25) < 0.01
+    fresh = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=0, loop=loop)
+    assert VideoActionPolicy(policy.vpm, TINY_POLICY).agm.pre.p_mean == -1.2  # the presets keep EDM's density
+    init = replace(fresh, init=str(tmp_path / "a" / "policy"))
+    train_agm(init, tmp_path / "b")  # the keys unset: init's density
+    assert VideoActionPolicy.from_pretrained(tmp_path / "b" / "policy").cfg.agm.p_mean == 0.5
+    with pytest.raises(ValueError, match="'sigma_p_mean'.*differs from init"):
+        train_agm(replace(init, sigma_p_mean=-1.2), tmp_path / "c2")
+    suite = load_config(TrainAGMConfig, "suite", stage=STAGE)  # the demo suite's recipe: pooled + N(0, 2²)
+    assert (suite.policy, suite.sigma_p_mean, suite.sigma_p_std) == ("tiny_pooled", 0.0, 2.0)
+    tuned = replace(suite, vpm=fresh.vpm, latents=fresh.latents, heldout=0, loop=loop, feature_dtype="fp32")
+    train_agm(replace(tuned, sigma_p_mean=0.5, sigma_p_std=0.25, policy="tiny", init=init.init), tmp_path / "f")
+    with pytest.raises(ValueError, match="'policy' .* and 'init' disagree.*p_mean"):  # the preset's 0.0 is not init's
+        train_agm(replace(tuned, policy="tiny", init=init.init), tmp_path / "g")
+    with pytest.raises(ValueError, match="'sigma_p_std' must be > 0"):
+        train_agm(replace(fresh, sigma_p_std=0.0), tmp_path / "d")
+    with pytest.raises(ValueError, match="set a lognormal density; preset 'vpp'"):
+        train_agm(replace(fresh, policy="vpp", sigma_p_mean=0.0), tmp_path / "e")
+
+
 def test_feature_file_is_reused_only_for_the_same_extraction(tmp_path, monkeypatch, caplog):
     """`feature_file`: a second head on the same VPM, cache, windows and seed reads the stored features; another
     seed (another x_T per window) extracts them again."""

@@ -122,7 +122,7 @@ class ActionGenerationModel(EDMDenoiser):
 
     def __init__(self, cfg: AGMConfig):
         super().__init__(
-            build_action_net(cfg), Preconditioning("edm", sigma_data=cfg.sigma_data, p_mean=-1.2, p_std=1.2)
+            build_action_net(cfg), Preconditioning("edm", sigma_data=cfg.sigma_data, p_mean=cfg.p_mean, p_std=cfg.p_std)
         )
         self.cfg = cfg
 
@@ -152,7 +152,8 @@ class ActionGenerationModel(EDMDenoiser):
         return karras_sigmas(c.num_steps, c.sigma_min, c.sigma_max, device=device)
 
     def training_sigmas(self, n: int, generator: torch.Generator | None, device: torch.device | str) -> Tensor:
-        """(n,) training σ: ln σ ~ N(−1.2, 1.2²) (EDM) or VPP's log-logistic(ln σ_data, 0.5) on [σ_min, σ_max]."""
+        """(n,) training σ: ln σ ~ N(p_mean, p_std²) (EDM: −1.2, 1.2) or VPP's log-logistic(ln σ_data, 0.5) on
+        [σ_min, σ_max]."""
         c = self.cfg
         if c.sigma_density == "loglogistic":
             return sample_log_logistic_sigmas(

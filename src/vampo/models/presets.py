@@ -243,6 +243,10 @@ class AGMConfig:
     # Training σ: "lognormal" ln σ ~ N(−1.2, 1.2²) (EDM) or "loglogistic" with loc ln σ_data, scale 0.5,
     # truncated to [σ_min, σ_max] (VPP's).
     sigma_density: Literal["lognormal", "loglogistic"] = "lognormal"
+    # Mean / std of ln σ for "lognormal" (EDM Table 1: −1.2 / 1.2). EDM's draws σ > 1 16 % of the time and σ > 20,
+    # where the 10-step sampler's first steps run, 0.02 % (experiments/agm_error.py scores D there).
+    p_mean: float = -1.2
+    p_std: float = 1.2
     # EDM data std of the actions (in [-1, 1]).
     sigma_data: float = 0.5
     # Dropout inside attention/FFN ("vampo" arch).
@@ -417,13 +421,15 @@ def policy_preset(name: str) -> PolicyConfig:
 # mean the behaviour of that time (the field's default). Only keys where a wrong fill-in cannot go unnoticed
 # qualify: `num_tokens`, `proprio_dim`, `arch` and `goal` change the module's weights (a position embedding, a
 # proprioception projection, VPP's layout, a goal encoder), so a checkpoint that needed another value fails the
-# state-dict check; the schedule, density and VPP-dropout keys arrived with the "vpp" arch, so a checkpoint
-# without them was written when their defaults were the only behaviour. Every other key is required.
+# state-dict check; the schedule, density and VPP-dropout keys arrived with the "vpp" arch, and the lognormal
+# density's p_mean / p_std later, so a checkpoint without them was written when their defaults were the only
+# behaviour. Every other key is required.
 LEGACY_OPTIONAL: dict[type, frozenset[str]] = {  # `vampo.config.from_dict(..., complete=True, optional=this)`
     VideoFormerConfig: frozenset({"num_tokens", "arch"}),
     PolicyConfig: frozenset({"goal"}),
     AGMConfig: frozenset(
-        {"proprio_dim", "arch", "schedule", "sigma_density", "attn_dropout", "resid_dropout", "mlp_dropout"}
+        {"proprio_dim", "arch", "schedule", "sigma_density", "attn_dropout", "resid_dropout", "mlp_dropout",
+         "p_mean", "p_std"}
     ),
 }
 

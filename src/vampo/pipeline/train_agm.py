@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 
 from vampo.eval.controller import FEATURE_DTYPES
 from vampo.models.policy import VideoActionPolicy, load_goal_encoder
-from vampo.models.presets import policy_preset
+from vampo.models.presets import PolicyConfig, policy_preset
 from vampo.models.vpm import VideoPredictionModel
 from vampo.pipeline.cache_stage import CacheStageConfig, open_cache
 from vampo.train import LoopConfig, Trainer, sample_indices
@@ -73,6 +73,10 @@ class TrainAGMConfig(CacheStageConfig):
     # A fresh head reads proprioception (robot_obs) when its preset does (tiny, tiny_pooled); false: it does not,
     # as VPP's head (the AGM then sees only the VPM's features and the instruction). None keeps the preset's.
     proprio: bool | None = None
+    # A fresh head's training σ density ln σ ~ N(sigma_p_mean, sigma_p_std²) (AGMConfig p_mean / p_std, stored with
+    # the policy); None keeps the preset's. A fine-tune (`init`) keeps init's.
+    sigma_p_mean: float | None = None
+    sigma_p_std: float | None = None
     # A policy folder whose `goal_encoder/` (VPP's OpenAI CLIP text tower, e.g. a `vampo convert vpp` output) a
     # fresh head with goal "openai_clip" (the vpp preset) embeds its goals with; None otherwise.
     goal_encoder: str | None = None
@@ -241,6 +245,21 @@ def proprio_of(dataset: Dataset, indices: list[int]) -> Tensor:
     return torch.stack(rows)
 
 
+def _with_density(preset: PolicyConfig, cfg: TrainAGMConfig) -> PolicyConfig:
+    """`preset` with the lognormal training density of `cfg.sigma_p_mean` / `cfg.sigma_p_std` where they are set."""
+    if cfg.sigma_p_mean is None and cfg.sigma_p_std is None:
+        return preset
+    if preset.agm.sigma_density != "lognormal":
+        raise ValueError(f"train-agm config keys 'sigma_p_mean' / 'sigma_p_std' set a lognormal density; preset "
+                         f"{cfg.policy!r} trains with {preset.agm.sigma_density!r}")  # fmt: skip
+    if cfg.sigma_p_std is not None and not cfg.sigma_p_std > 0:
+        raise ValueError(f"train-agm config key 'sigma_p_std' must be > 0, got {cfg.sigma_p_std}")
+    a = preset.agm
+    a = replace(a, p_mean=a.p_mean if cfg.sigma_p_mean is None else cfg.sigma_p_mean,
+                p_std=a.p_std if cfg.sigma_p_std is None else cfg.sigma_p_std)  # fmt: skip
+    return replace(preset, agm=a)
+
+
 def build_policy(cfg: TrainAGMConfig, vpm: VideoPredictionModel, device: torch.device) -> VideoActionPolicy:
     """The policy to train: `cfg.init` loaded as it is (architecture and heads), or preset `cfg.policy`, fresh."""
     if cfg.init is not None:
@@ -249,7 +268,8 @@ def build_policy(cfg: TrainAGMConfig, vpm: VideoPredictionModel, device: torch.d
         src = shipped_policy_dir() if cfg.init == "shipped" else Path(cfg.init)
         if not src.is_dir():
             raise FileNotFoundError(f"train-agm config key 'init': policy folder not found: {src}")
-        expected = None if cfg.policy is None else policy_preset(cfg.policy)  # a named preset must match init's
+        # a named preset (with the density keys, which a preset like `suite` sets) must match init's
+        expected = None if cfg.policy is None else _with_density(policy_preset(cfg.policy), cfg)
         try:
             policy = VideoActionPolicy.from_pretrained(src, expected=expected, vpm=vpm, clip_path=cfg.clip_path)
         except ValueError as e:
@@ -262,6 +282,10 @@ def build_policy(cfg: TrainAGMConfig, vpm: VideoPredictionModel, device: torch.d
         if cfg.proprio is not None and cfg.proprio != policy.uses_proprio:
             raise ValueError(f"train-agm config key 'proprio' ({cfg.proprio}) differs from init's AGM (proprio_dim="
                              f"{policy.cfg.agm.proprio_dim}); a fine-tune keeps init's inputs")  # fmt: skip
+        for key, have in (("sigma_p_mean", policy.cfg.agm.p_mean), ("sigma_p_std", policy.cfg.agm.p_std)):
+            if getattr(cfg, key) is not None and getattr(cfg, key) != have:
+                raise ValueError(f"train-agm config key {key!r} ({getattr(cfg, key)}) differs from init's AGM "
+                                 f"({have}); a fine-tune keeps init's training density")  # fmt: skip
         return policy.to(device)
     with torch.random.fork_rng():
         torch.manual_seed(cfg.loop.seed)
@@ -274,6 +298,7 @@ def build_policy(cfg: TrainAGMConfig, vpm: VideoPredictionModel, device: torch.d
         elif cfg.proprio and not preset.agm.proprio_dim:
             raise ValueError(f"train-agm config key 'proprio': preset {cfg.policy or 'tiny'!r} has no proprioception "
                              "input (VPP's head)")  # fmt: skip
+        preset = _with_density(preset, cfg)
         goal = None
         if preset.goal == "openai_clip":
             if cfg.goal_encoder is None:
