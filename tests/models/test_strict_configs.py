@@ -32,7 +32,14 @@ FILES = {
     "video_former/config.json": None,
     "agm/config.json": None,
 }
-LEGACY = {"video_former.num_tokens", "agm.proprio_dim", "num_tokens", "proprio_dim"}
+def _legacy(rel: str, key: str) -> bool:
+    """Whether `key` of file `rel` may be absent (`LEGACY_OPTIONAL`: a checkpoint older than the key)."""
+    if rel == "vampo_policy.json":
+        part, _, leaf = key.split(".", 1)[-1].rpartition(".")
+        cls = {"": PolicyConfig, "agm": AGMConfig, "video_former": VideoFormerConfig}.get(part)
+    else:
+        cls, leaf = {"agm/config.json": AGMConfig, "video_former/config.json": VideoFormerConfig}.get(rel), key
+    return cls is not None and leaf in LEGACY_OPTIONAL.get(cls, ())
 
 pytestmark = pytest.mark.skipif(not (SHIPPED / "vampo_policy.json").is_file(), reason="no shipped tiny policy")
 
@@ -110,7 +117,7 @@ def _load(root: Path, rel: str) -> None:
         VideoActionPolicy.from_pretrained(root, vpm=object())  # config errors come before the VPM is touched
 
 
-@pytest.mark.parametrize(("rel", "key"), [c for c in CASES if c[1].split(".", 1)[-1] not in LEGACY], ids=str)
+@pytest.mark.parametrize(("rel", "key"), [c for c in CASES if not _legacy(*c)], ids=str)
 def test_missing_key_names_file_and_key(policy_dir, rel, key):
     path = policy_dir / rel
     data = json.loads(path.read_text())
