@@ -237,7 +237,8 @@ def parse_overrides(overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:
 def load_config(
     cls: type[T], preset: str | None = None, overrides: list[str] | tuple[str, ...] = (), stage: str | None = None
 ) -> T:
-    """Defaults of `cls` ← preset YAML ← overrides; every key and type is checked."""
+    """Defaults of `cls` ← preset YAML ← overrides; every key and type is checked. A preset file may itself start
+    from another preset of its stage (`preset: NAME` at its top level)."""
     cfg = cls()
     if preset is not None:
         path = preset_path(preset, stage)
@@ -247,7 +248,7 @@ def load_config(
             raise ConfigError(f"{path}: not valid YAML: {e}") from e
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: top level must be a mapping, got {type(data).__name__}")
-        cfg = _from_dict(cls, data, str(path), base=cfg)
+        cfg = _dataclass_value(cls, data, str(path), "", cfg)
     if overrides:
         cfg = _from_dict(cls, parse_overrides(overrides), "command-line override", base=cfg)
     return cfg

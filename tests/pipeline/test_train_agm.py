@@ -179,6 +179,8 @@ def test_sigma_density_keys_train_and_store_the_head_s_density(tmp_path):
         train_agm(replace(init, sigma_p_mean=-1.2), tmp_path / "c2")
     suite = load_config(TrainAGMConfig, "suite", stage=STAGE)  # the demo suite's recipe: pooled + N(0, 2²)
     assert (suite.policy, suite.sigma_p_mean, suite.sigma_p_std) == ("tiny_pooled", 0.0, 2.0)
+    pooled = load_config(TrainAGMConfig, "pooled", stage=STAGE)  # suite's file starts from it (`preset: pooled`)
+    assert suite.loop == replace(pooled.loop, eval_every=1000) and suite.heldout == pooled.heldout
     tuned = replace(suite, vpm=fresh.vpm, latents=fresh.latents, heldout=0, loop=loop, feature_dtype="fp32")
     train_agm(replace(tuned, sigma_p_mean=0.5, sigma_p_std=0.25, policy="tiny", init=init.init), tmp_path / "f")
     with pytest.raises(ValueError, match="'policy' .* and 'init' disagree.*p_mean"):  # the preset's 0.0 is not init's

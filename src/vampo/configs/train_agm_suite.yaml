@@ -4,18 +4,9 @@
 # (26 k windows, every 4th frame) it took the head from 0.15 to 0.39 of first subtasks, Avg Len 0.20 → 0.72 on
 # 100 chains (docs/results.md, "The demo suite"). Features under bf16 autocast (1.7× faster on CPUs with bf16
 # units): evaluate the policy with `feature_dtype=bf16`.
-policy: tiny_pooled
-heldout: 32
+preset: pooled
 sigma_p_mean: 0.0
 sigma_p_std: 2.0
 feature_dtype: bf16
 loop:
-  steps: 4000
-  batch_size: 256
-  lr: 1.0e-3
-  weight_decay: 0.01
-  warmup_steps: 100
-  threads: 2
-  log_every: 50
-  checkpoint_every: 500
   eval_every: 1000
