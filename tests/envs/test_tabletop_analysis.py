@@ -7,7 +7,14 @@ import pytest
 
 from calvin_fixtures import fake_episode
 from vampo.data.calvin import CalvinWriter
-from vampo.envs.tabletop.analysis import expert_futures, layout_features, state_windows, success_by_category
+from vampo.envs.tabletop.analysis import (
+    FUNNEL,
+    expert_futures,
+    fixture_funnel,
+    layout_features,
+    state_windows,
+    success_by_category,
+)
 from vampo.envs.tabletop.scene import SCENES
 from vampo.envs.tabletop.tasks import TASK_INDEX, TASKS
 
@@ -81,3 +88,53 @@ def test_oracle_replay_reproduces_the_recording_and_expert_samples_vary(tmp_path
     assert smp.shape == (2, 4, *rec.shape)
     np.testing.assert_array_equal(smp[:, :, 0], np.broadcast_to(rec[0], smp[:, :, 0].shape))
     assert not np.array_equal(smp[0, 0, 2], smp[0, 1, 2])  # each run draws its own speed and action noise
+
+
+def _rollout(tasks, scenes, act):
+    """(robot (T, N, 15), scene (T, N, 24), completed) of one-subtask episodes driven by act(state) → (N, 7)."""
+    from vampo.envs.chains import run_chains
+    from vampo.envs.tabletop.chains import start_state_for_task
+    from vampo.envs.tabletop.env import TabletopVecEnv
+
+    rng = np.random.default_rng(0)
+    seqs = [(sc, start_state_for_task(t, sc, rng), (t,)) for t, sc in zip(tasks, scenes, strict=True)]
+    env = TabletopVecEnv.for_sequences(seqs)
+    rows = []
+
+    class Ctrl:
+        def begin(self, state, tasks, mask):
+            self.inner = act(state, tasks)
+
+        def act(self, obs, state, mask):
+            rows.append((state["robot_obs"].copy(), state["scene_obs"].copy()))
+            return self.inner(state)[:, None]
+
+    res = run_chains(Ctrl(), seqs, env, max_steps=150, progress=False)
+    return np.stack([r for r, _ in rows]), np.stack([s for _, s in rows]), [c.completed for c in res.chains], env
+
+
+def test_fixture_funnel_the_expert_passes_every_stage_and_a_still_arm_none():
+    from vampo.envs.tabletop.experts import TabletopExpert
+
+    tasks = ["open_drawer", "close_drawer", "move_slider_left", "move_slider_right", "turn_on_lightbulb",
+             "turn_off_lightbulb"]  # fmt: skip
+    scenes = ["A", "B", "C", "D", "A", "D"]
+
+    def expert(state, ts):
+        e = TabletopExpert(scenes, rng=np.random.default_rng(0))
+        e.begin(state, ts)
+        return e.act
+
+    robot, scene, done, env = _rollout(tasks, scenes, expert)
+    assert done == [1] * 6
+    f = fixture_funnel(tasks, robot, scene, env.layout)
+    assert set(f) == set(FUNNEL) and all(f[k].all() for k in FUNNEL)
+
+    def still(state, ts):
+        return lambda st: np.tile(np.array([0, 0, 0, 0, 0, 0, -1.0]), (len(ts), 1))  # closed, not moving
+
+    robot, scene, done, env = _rollout(tasks, scenes, still)
+    f = fixture_funnel(tasks, robot, scene, env.layout)
+    assert done == [0] * 6 and not any(f[k].any() for k in FUNNEL)
+    with pytest.raises(ValueError, match="task category 'led' has no grasped fixture"):
+        fixture_funnel(["turn_on_led"], robot[:, :1], scene[:, :1], env.layout.subset([0]))

@@ -241,3 +241,71 @@ def test_one_frame_cache_trains_the_agm_and_no_vpm(tmp_path):
                                        heldout_latents=str(tmp_path / "c"), heldout=2, loop=loop), tmp_path / "w")
     with pytest.raises(ValueError, match="post-train: the latent cache .* holds windows of 1 frame"):
         post_train(PostTrainConfig(latents=str(tmp_path / "c"), heldout_latents=str(tmp_path / "c")), tmp_path / "p")
+
+
+def test_closed_loop_evaluation_is_vampo_evaluate_s_headline(tmp_path):
+    from vampo.envs.tabletop.environment import TabletopEval
+    from vampo.pipeline.evaluate import EvaluateConfig, evaluate
+
+    vpm_and_cache(tmp_path, 8)
+    env = TabletopEval(num_chains=3, batch=3, chain_len=2, max_steps=12, scenes=["A"], suite="fixtures")
+    loop = LoopConfig(steps=2, batch_size=2, log_every=1, eval_every=1, device="cpu", tensorboard=False, threads=1)
+    cfg = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=0, loop=loop,
+                         closed_loop=True, env=env)  # fmt: skip
+    m = train_agm(cfg, tmp_path / "a")
+    rows = [r for r in read_metrics(tmp_path / "a" / "metrics.jsonl") if "closed_loop_avg_len" in r]
+    assert [r["step"] for r in rows] == [1, 2] and "heldout_action_mse" not in m
+    res = evaluate(EvaluateConfig(policy=str(tmp_path / "a" / "policy"), env=env, record=0, device="cpu"),
+                   tmp_path / "e", progress=False)  # fmt: skip
+    assert m["closed_loop_avg_len"] == res["avg_len"] and m["closed_loop_first"] == res["success_in_a_row"][0]
+
+
+def test_closed_loop_settings_fail_before_the_run_folder(tmp_path):
+    from vampo.envs.tabletop.environment import TabletopEval
+
+    cfg = TrainAGMConfig(vpm="v", latents="c", closed_loop=True, env=TabletopEval(num_chains=0))
+    with pytest.raises(ValueError, match=r"train-agm config key env\.num_chains must be >= 1"):
+        train_agm(cfg, tmp_path / "a")
+    assert not (tmp_path / "a").exists()
+
+
+def test_closed_loop_metrics_read_the_environment_s_headline():
+    from vampo.envs.protocol import EvalOutcome
+    from vampo.pipeline.train_agm import closed_loop_metrics
+
+    class FakeEnv:
+        def __init__(self, outcome):
+            self.outcome, self.calls = outcome, []
+
+        def evaluate(self, settings, policy, seed, record, progress):
+            self.calls.append((settings, seed, record, callable(policy)))
+            return self.outcome
+
+    chains = FakeEnv(EvalOutcome("chains", {"success_in_a_row": [0.5, 0.25], "avg_len": 0.75}, {}, []))
+    assert closed_loop_metrics(object(), "S", chains, 3, encoder=object()) == {
+        "closed_loop_first": 0.5, "closed_loop_avg_len": 0.75}  # fmt: skip
+    assert chains.calls == [("S", 3, 0, True)]  # its settings and seed, no videos, a policy factory
+    episodes = FakeEnv(EvalOutcome("episodes", {"mean_success": 0.4}, {}, []))
+    assert closed_loop_metrics(object(), "S", episodes, 0, encoder=object()) == {"closed_loop_mean_success": 0.4}
+
+
+def test_goal_noise_is_seeded_gaussian_and_changes_training(tmp_path):
+    from vampo.pipeline.train_agm import noisy_goal
+
+    goal = torch.zeros(4000, 384)
+    a = noisy_goal(goal, 0.025, torch.Generator().manual_seed(1))
+    assert torch.equal(a, noisy_goal(goal, 0.025, torch.Generator().manual_seed(1)))  # the step's generator decides
+    assert abs(a.std().item() - 0.025) < 5e-4 and abs(a.mean().item()) < 5e-4
+    assert a.norm(dim=1).mean().item() == pytest.approx(0.025 * 384**0.5, rel=0.02)  # the norm the comment cites
+    assert noisy_goal(goal, 0.0, torch.Generator()) is goal
+
+    vpm_and_cache(tmp_path, 8)
+    loop = LoopConfig(steps=2, batch_size=2, log_every=1, device="cpu", tensorboard=False, threads=1, lr=1e-2)
+    base = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=0, loop=loop)
+    weights = {}
+    for name, std in (("a", 0.0), ("b", 0.5)):
+        train_agm(replace(base, goal_noise=std), tmp_path / name)
+        weights[name] = load_file(str(latest_checkpoint(tmp_path / name) / "model.safetensors"))
+    assert any(not torch.equal(weights["a"][k], weights["b"][k]) for k in weights["a"])
+    with pytest.raises(ValueError, match="train-agm config key 'goal_noise' must be >= 0, got -0.1"):
+        train_agm(replace(base, goal_noise=-0.1), tmp_path / "c2")

@@ -73,15 +73,20 @@ def load_policy(policy: str, vpm: str | None = None) -> Any:
     return VideoActionPolicy.from_pretrained(policy, vpm=new_vpm)
 
 
-def check_config(cfg: EvaluateConfig, env: Environment) -> None:
-    """Raise naming the key that cannot work, before anything is loaded."""
-    if not isinstance(cfg.env, env.eval_settings):
-        raise ValueError(f"evaluate config key 'env': settings of {type(cfg.env).__name__} for environment "
+def check_env_settings(settings: EvalSettings, env: Environment, stage: str = "evaluate") -> None:
+    """Raise naming `stage`'s `env.*` key that cannot work in `env` (settings of another environment, a bad value)."""
+    if not isinstance(settings, env.eval_settings):
+        raise ValueError(f"{stage} config key 'env': settings of {type(settings).__name__} for environment "
                          f"{env.name!r}")  # fmt: skip
     try:
-        cfg.env.validate()
+        settings.validate()
     except ValueError as e:
-        raise ValueError(f"evaluate config key {e}") from e
+        raise ValueError(f"{stage} config key {e}") from e
+
+
+def check_config(cfg: EvaluateConfig, env: Environment) -> None:
+    """Raise naming the key that cannot work, before anything is loaded."""
+    check_env_settings(cfg.env, env)
     if cfg.record < 0:
         raise ValueError(f"evaluate config key 'record' must be >= 0, got {cfg.record}")
     if cfg.execute < 0:
@@ -118,7 +123,7 @@ def evaluate(cfg: EvaluateConfig, out: str | Path, policy: Any = None, encoder: 
             learned = policy if policy is not None else load_policy(cfg.policy, cfg.vpm)
             if isinstance(learned, torch.nn.Module):  # any object with predict_actions works; modules move
                 learned = learned.to(device)
-            controller = _policy_factory(learned, encoder, cfg.policy_seed, cfg.execute, cfg.shuffle_features,
+            controller = policy_factory(learned, encoder, cfg.policy_seed, cfg.execute, cfg.shuffle_features,
                                          cfg.feature_dtype)  # fmt: skip
         outcome = env.evaluate(cfg.env, controller, seed=cfg.policy_seed, record=cfg.record, progress=progress)
         result = write_results(outcome, cfg, out, run)
@@ -129,8 +134,9 @@ def evaluate(cfg: EvaluateConfig, out: str | Path, policy: Any = None, encoder: 
     return result
 
 
-def _policy_factory(policy: Any, encoder: Any, seed: int, execute: int = 0, shuffle_features: bool = False,
-                    feature_dtype: str = "fp32") -> Any:  # fmt: skip
+def policy_factory(policy: Any, encoder: Any, seed: int, execute: int = 0, shuffle_features: bool = False,
+                   feature_dtype: str = "fp32") -> Any:  # fmt: skip
+    """`factory(n, instruction)` → a PolicyController of `policy` for n envs (the environments' PolicyFactory)."""
     from vampo.eval.controller import PolicyController, uses_sentence_embeddings
 
     if encoder is None and uses_sentence_embeddings(policy):

@@ -6,7 +6,8 @@ c_a = (Video Former(first-step features of both cameras), goal of the instructio
 forward at σ_0 = 700 under no_grad: by default extracted once per window before training (`feature_cache`,
 one seeded x_T per window; 5× faster at tiny scale), or from a fresh x_T per window and step as VPP trains.
 Runs in the training chassis (`vampo.train`): OUT/run.json, config.yaml, metrics.jsonl, tb/, checkpoints/
-(resumable) and OUT/policy/ (VideoActionPolicy).
+(resumable) and OUT/policy/ (VideoActionPolicy). At every `loop.eval_every` it scores held-out action MSE and, with
+`closed_loop`, runs the policy in an environment (`env.*`, as `vampo evaluate` takes them).
 """
 
 from __future__ import annotations
@@ -22,7 +23,9 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 from tqdm.auto import tqdm
 
-from vampo.eval.controller import FEATURE_DTYPES
+from vampo.envs.protocol import Environment, EvalSettings, get_env
+from vampo.envs.tabletop.environment import TabletopEval
+from vampo.eval.controller import FEATURE_DTYPES, uses_sentence_embeddings
 from vampo.models.policy import VideoActionPolicy, load_goal_encoder
 from vampo.models.presets import PolicyConfig, policy_preset
 from vampo.models.vpm import VideoPredictionModel
@@ -83,6 +86,19 @@ class TrainAGMConfig(CacheStageConfig):
     # A policy folder, or "shipped", whose Video Former + AGM weights start training (the demo retrains the
     # base AGM on post-trained features this way); None = a fresh init of preset `policy`.
     init: str | None = None
+    # Std of Gaussian noise added to each element of a training sample's goal vector, fresh every step (0: none).
+    # The suite's unseen evaluation sentences lie 0.53 (up to 0.79) from their task's nearest training paraphrase
+    # in MiniLM's unit-norm space, and its on/off pairs no closer than paraphrases of one task (0.71 vs 0.72):
+    # trained on 5 points per task the head answers an unseen sentence arbitrarily. 0.025 (noise of norm ≈ 0.5 in
+    # 384 dims) trains it on a neighbourhood that size, where the scene must say which of a pair is due.
+    goal_noise: float = 0.0
+    # Run the policy closed loop at every `loop.eval_every` and at the end, in `env` with `feature_dtype` features,
+    # and log its headline (closed_loop_first and closed_loop_avg_len for chains, closed_loop_mean_success for
+    # per-task episodes). Held-out action MSE does not rank heads for the closed loop (docs/results.md): this is
+    # the gate a recipe change wants. 100 chains of the tiny suite take ~3 min on 2 cores.
+    closed_loop: bool = False
+    # That evaluation's environment and settings, as `vampo evaluate`'s `env.*` (env.suite, env.scenes, …).
+    env: EvalSettings = field(default_factory=TabletopEval)
     # The loop (the cache must hold `latents_gripper`: `vampo encode` with gripper=true; held-out: action MSE).
     loop: LoopConfig = field(default_factory=lambda: LoopConfig(lr=1e-4, batch_size=16))
 
@@ -220,18 +236,41 @@ def save_feature_file(path: Path, cache: FeatureCache, key: dict[str, str]) -> N
 
 @torch.no_grad()
 def heldout_action_mse(policy: VideoActionPolicy, dataset: Dataset, indices: list[int], seed: int = 0,
-                       chunk: int | None = None) -> float:  # fmt: skip
+                       chunk: int | None = None, autocast: torch.dtype | None = None) -> float:  # fmt: skip
     """Mean squared error of sampled action chunks (the AGM's own steps) against the expert chunks, `chunk`
-    windows per VPM call (None = all at once; 256 windows of VPP's two 256² cameras take ≈ 170 GB)."""
+    windows per VPM call (None = all at once; 256 windows of VPP's two 256² cameras take ≈ 170 GB); `autocast`:
+    the VPM's dtype, as the features were extracted for training (None: fp32)."""
     device = policy._device()
     step = chunk or len(indices)
     g = torch.Generator(device=device).manual_seed(seed)
     errors = []
     for i in range(0, len(indices), step):
         first, tokens, goal, actions, proprio = _inputs(policy, [dataset[j] for j in indices[i : i + step]], device)
-        pred = policy.agm.sample(policy.agm_cond(policy.features(first, tokens, g), goal, proprio), g)  # (b, K, 7)
+        feats = policy.features(first, tokens, g, autocast)
+        pred = policy.agm.sample(policy.agm_cond(feats, goal, proprio), g)  # (b, K, 7)
         errors.append((pred - actions) ** 2)
     return float(torch.cat(errors).mean())
+
+
+def noisy_goal(goal: Tensor, std: float, g: torch.Generator) -> Tensor:
+    """goal + std·ε, ε ~ N(0, I) drawn from `g` (the step's generator: a resumed run draws the same noise)."""
+    if std == 0:
+        return goal
+    return goal + std * torch.randn(goal.shape, generator=g, device=g.device).to(goal.device, goal.dtype)
+
+
+def closed_loop_metrics(policy: VideoActionPolicy, settings: EvalSettings, env: Environment, seed: int,
+                        feature_dtype: str = "fp32", encoder=None) -> dict[str, float]:  # fmt: skip
+    """The closed-loop headline of `policy` in `env` (chains: first-subtask success and Avg Len; episodes: mean
+    success), by the same loop and controller as `vampo evaluate` with the whole chunk executed."""
+    from vampo.pipeline.evaluate import policy_factory
+
+    factory = policy_factory(policy, encoder, seed, feature_dtype=feature_dtype)
+    outcome = env.evaluate(settings, factory, seed=seed, record=0, progress=False)
+    s = outcome.summary
+    if outcome.metric == "chains":
+        return {"closed_loop_first": float(s["success_in_a_row"][0]), "closed_loop_avg_len": float(s["avg_len"])}
+    return {"closed_loop_mean_success": float(s["mean_success"])}
 
 
 def proprio_of(dataset: Dataset, indices: list[int]) -> Tensor:
@@ -326,9 +365,17 @@ def train_agm(
     if cfg.feature_file is not None and not cfg.feature_cache:
         raise ValueError("train-agm config key 'feature_file' keeps the feature cache on disk: it needs "
                          "feature_cache=true")  # fmt: skip
+    if not cfg.goal_noise >= 0:
+        raise ValueError(f"train-agm config key 'goal_noise' must be >= 0, got {cfg.goal_noise}")
     if cfg.feature_dtype not in FEATURE_DTYPES:
         raise ValueError(f"train-agm config key 'feature_dtype' must be one of {list(FEATURE_DTYPES)}, "
                          f"got {cfg.feature_dtype!r}")  # fmt: skip
+    env = None
+    if cfg.closed_loop:  # the environment's settings fail here, before the run folder and the features
+        from vampo.pipeline.evaluate import check_env_settings
+
+        env = get_env(cfg.env.name)
+        check_env_settings(cfg.env, env, "train-agm")
     dataset, train_n, eval_ds, held = open_cache(cfg, "train-agm", dataset)
     if cfg.max_windows:
         train_n = min(train_n, cfg.max_windows)
@@ -362,16 +409,31 @@ def train_agm(
                 j = torch.tensor(rows)
                 feats = cache.tokens[j].to(device).float()  # (b, F, T, C)
                 goal, actions = cache.goal[j].to(device), cache.actions[j].to(device)
+                goal = noisy_goal(goal, cfg.goal_noise, g)
                 proprio = None if cache.proprio is None else cache.proprio[j]
                 return policy.agm.loss(actions, policy.agm_cond(feats, goal, proprio), g), {}, actions.shape[0]
             first, tokens, goal, actions, proprio = _inputs(policy, [dataset[windows[r]] for r in rows], device)
+            goal = noisy_goal(goal, cfg.goal_noise, g)
             return policy.loss(first, tokens, goal, actions, g, proprio=proprio), {}, actions.shape[0]
 
-        def evaluate(i: int) -> dict[str, float]:
-            mse = heldout_action_mse(policy, eval_ds, held, cfg.loop.seed, cfg.loop.batch_size)  # chunks of a batch
-            return {"heldout_action_mse": mse}
+        autocast = FEATURE_DTYPES[cfg.feature_dtype]
+        encoder = None
+        if env is not None and uses_sentence_embeddings(policy):
+            from vampo.data.text import SentenceEncoder
 
-        metrics = trainer.fit(trainer.supervised(loss_fn), evaluate if held else None, resume=resume)
+            encoder = SentenceEncoder()  # once, not at every evaluation
+
+        def evaluate(i: int) -> dict[str, float]:
+            out = {}
+            if held:  # chunks of a batch per VPM call
+                out["heldout_action_mse"] = heldout_action_mse(policy, eval_ds, held, cfg.loop.seed,
+                                                               cfg.loop.batch_size, autocast)  # fmt: skip
+            if env is not None:
+                out.update(closed_loop_metrics(policy, cfg.env, env, cfg.loop.seed, cfg.feature_dtype, encoder))
+            return out
+
+        use_eval = bool(held) or env is not None
+        metrics = trainer.fit(trainer.supervised(loss_fn), evaluate if use_eval else None, resume=resume)
         if sr.info.is_main:
             policy.save_pretrained(out / "policy", save_vpm=cfg.save_vpm)  # the heads hold the EMA (when on)
         sr.run.finish()

@@ -1,7 +1,8 @@
 """Privileged-state tools for the tabletop's diagnostics (experiments/): what a vision policy has to infer.
 
 Fixture coordinates of each scene variant, the scene of each recorded annotation, state → action windows of a
-recorded split, success tallies per task category, and expert futures re-run from a recorded state.
+recorded split, success tallies per task category, how far a controller got towards holding a fixture, and expert
+futures re-run from a recorded state.
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vampo.envs.tabletop.scene import SCENES
+from vampo.envs.tabletop import scene as S
+from vampo.envs.tabletop.scene import SCENES, LayoutBatch
 from vampo.envs.tabletop.tasks import CATEGORY_OF, TASK_INDEX, TASKS
 
 
@@ -72,6 +74,53 @@ def success_by_category(seqs: list[tuple], completed: list[int]) -> tuple[float,
     for (_, _, chain), d in zip(seqs, completed, strict=True):
         cat[CATEGORY_OF[chain[0]]].append(d)
     return round(float(np.mean(completed)), 3), {c: round(float(np.mean(v)), 3) for c, v in sorted(cat.items())}
+
+
+# The fixtures a closed gripper drags (physics.step): category → its scene_obs index and the grasp zone
+# (|dx|, |dy|, z range) around its handle in which the fixture follows the tcp.
+GRASPED = {
+    "drawer": (S.DRAWER, S.HANDLE_ZONE),
+    "slider": (S.SLIDER, S.KNOB_ZONE),
+    "lightbulb": (S.SWITCH, S.SWITCH_ZONE),
+}
+FUNNEL = ("zone_xy", "zone", "held", "moved")
+
+
+def grasp_point(category: str, scene_obs: np.ndarray, layout: LayoutBatch) -> np.ndarray:
+    """(N, 2) x, y of the handle a closed gripper must hold to drag fixture `category`, for scene_obs (N, 24)."""
+    if category == "drawer":
+        return layout.handle_xy(scene_obs[:, S.DRAWER])
+    if category == "slider":
+        return np.stack([layout.lid_x(scene_obs[:, S.SLIDER]), np.full(len(scene_obs), S.KNOB_Y)], -1)
+    if category == "lightbulb":
+        return np.stack([layout.switch_knob_x(scene_obs[:, S.SWITCH]), layout.switch_y], -1)
+    raise ValueError(f"no grasped fixture for task category {category!r} (known: {sorted(GRASPED)})")
+
+
+def fixture_funnel(
+    tasks: list[str], robot: np.ndarray, scene: np.ndarray, layout: LayoutBatch
+) -> dict[str, np.ndarray]:
+    """Per env, whether the tcp ever came within the grasp zone of its task's fixture in x, y (`zone_xy`) and in
+    x, y, z (`zone`), held it there closed as physics.step requires (`held`), and moved it by > 1 cm (`moved`);
+    robot (T, N, 15), scene (T, N, 24) recorded states, one grasped-fixture task per env (GRASPED)."""
+    n = len(tasks)
+    out = {k: np.zeros(n, bool) for k in FUNNEL}
+    cat = [CATEGORY_OF[t] for t in tasks]
+    for c in sorted(set(cat)):
+        j = np.array([i for i in range(n) if cat[i] == c])
+        if c not in GRASPED:
+            raise ValueError(f"task category {c!r} has no grasped fixture (known: {sorted(GRASPED)})")
+        fix, (hx, hy, z0, z1) = GRASPED[c]
+        lay = layout.subset(j)
+        tcp, sc = robot[:, j, :3], scene[:, j]
+        hxy = np.stack([grasp_point(c, sc[t], lay) for t in range(len(sc))])  # (T, n_c, 2)
+        xy = (np.abs(tcp[..., 0] - hxy[..., 0]) < hx) & (np.abs(tcp[..., 1] - hxy[..., 1]) < hy)
+        zone = xy & (tcp[..., 2] >= z0) & (tcp[..., 2] <= z1)
+        closed = (robot[:, j, S.WIDTH] < S.CLOSED_W) & (robot[:, j, S.GRIP_ACTION] < 0)  # closed, and told to stay
+        held = zone[:-1] & closed[:-1] & (robot[1:, j, S.GRIP_ACTION] < 0)
+        out["zone_xy"][j], out["zone"][j], out["held"][j] = xy.any(0), zone.any(0), held.any(0)
+        out["moved"][j] = np.abs(sc[:, :, fix] - sc[:1, :, fix]).max(0) > 0.01
+    return out
 
 
 def expert_futures(split: str | Path, starts: list[int], tasks: list[str], num_frames: int, stride: int,
