@@ -27,8 +27,7 @@ from vampo.envs.tabletop.analysis import FUNNEL, GRASPED, fixture_funnel, grasp_
 from vampo.envs.tabletop.chains import start_state_for_task
 from vampo.envs.tabletop.env import TabletopVecEnv
 from vampo.envs.tabletop.tasks import CATEGORY_OF, suite_tasks
-
-FEATURE_DTYPES = ("fp32", "bf16")
+from vampo.eval.controller import FEATURE_DTYPES
 
 
 def main() -> None:
@@ -37,7 +36,7 @@ def main() -> None:
     ap.add_argument("--per-task", type=int, default=2, help="start states per task and scene")
     ap.add_argument("--scenes", default="A,B,C,D")
     ap.add_argument("--seed", type=int, default=7, help="draws the start states")
-    ap.add_argument("--feature-dtype", default="bf16", choices=FEATURE_DTYPES)
+    ap.add_argument("--feature-dtype", default="bf16", choices=list(FEATURE_DTYPES))
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

@@ -124,7 +124,7 @@ def evaluate(cfg: EvaluateConfig, out: str | Path, policy: Any = None, encoder: 
             if isinstance(learned, torch.nn.Module):  # any object with predict_actions works; modules move
                 learned = learned.to(device)
             controller = policy_factory(learned, encoder, cfg.policy_seed, cfg.execute, cfg.shuffle_features,
-                                         cfg.feature_dtype)  # fmt: skip
+                                        cfg.feature_dtype)  # fmt: skip
         outcome = env.evaluate(cfg.env, controller, seed=cfg.policy_seed, record=cfg.record, progress=progress)
         result = write_results(outcome, cfg, out, run)
         run.finish()

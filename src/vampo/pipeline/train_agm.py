@@ -90,7 +90,8 @@ class TrainAGMConfig(CacheStageConfig):
     # The suite's unseen evaluation sentences lie 0.53 (up to 0.79) from their task's nearest training paraphrase
     # in MiniLM's unit-norm space, and its on/off pairs no closer than paraphrases of one task (0.71 vs 0.72):
     # trained on 5 points per task the head answers an unseen sentence arbitrarily. 0.025 (noise of norm ≈ 0.5 in
-    # 384 dims) trains it on a neighbourhood that size, where the scene must say which of a pair is due.
+    # 384 dims) trains it on a neighbourhood that size; measured: +0.05 first subtasks over its control on 100
+    # chains, inside their noise, and the bulb still fails (docs/results.md). Not in a preset.
     goal_noise: float = 0.0
     # Run the policy closed loop at every `loop.eval_every` and at the end, in `env` with `feature_dtype` features,
     # and log its headline (closed_loop_first and closed_loop_avg_len for chains, closed_loop_mean_success for
