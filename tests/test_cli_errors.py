@@ -119,6 +119,18 @@ def test_data_generate_refuses_flags_of_another_environment_and_bad_values(tmp_p
     assert "nothing: not a folder" in _err(capsys)
 
 
+def test_data_generate_settings_after_the_scenes_are_settings_not_scenes(tmp_path, capsys, monkeypatch):
+    # `--scenes A B C D suite=fixtures` (as docs/results.md records it): nargs="+" would take suite=fixtures as a scene
+    from vampo.envs.tabletop.environment import ENV
+
+    seen = {}
+    monkeypatch.setattr(type(ENV), "generate", lambda self, out, settings, *a, **k: seen.update(s=settings) or {})
+    assert main(["data", "generate", "--out", str(tmp_path / "d"), "--scenes", "A", "D", "suite=fixtures"]) == 0
+    assert seen["s"].scenes == ["A", "D"] and seen["s"].suite == "fixtures"
+    assert main(["data", "generate", "--out", str(tmp_path / "d"), "--scenes", "suite=fixtures"]) == 2
+    assert "--scenes: no scene name before 'suite=fixtures'" in _err(capsys)
+
+
 def test_evaluate_environment_settings_are_checked(tmp_path, capsys):
     assert main(["evaluate", "--out", str(tmp_path / "a"), "policy=random", "env.num_chains=0"]) == 2
     assert "env.num_chains must be >= 1" in _err(capsys)

@@ -179,6 +179,7 @@ def test_sigma_density_keys_train_and_store_the_head_s_density(tmp_path):
         train_agm(replace(init, sigma_p_mean=-1.2), tmp_path / "c2")
     suite = load_config(TrainAGMConfig, "suite", stage=STAGE)  # the demo suite's recipe: pooled + N(0, 2²)
     assert (suite.policy, suite.sigma_p_mean, suite.sigma_p_std) == ("tiny_pooled", 0.0, 2.0)
+    assert suite.feature_dtype == "fp32"  # bf16 is 8× slower on CPUs without bf16 units
     pooled = load_config(TrainAGMConfig, "pooled", stage=STAGE)  # suite's file starts from it (`preset: pooled`)
     assert suite.loop == replace(pooled.loop, eval_every=1000) and suite.heldout == pooled.heldout
     tuned = replace(suite, vpm=fresh.vpm, latents=fresh.latents, heldout=0, loop=loop, feature_dtype="fp32")
@@ -234,11 +235,12 @@ def test_one_frame_cache_trains_the_agm_and_no_vpm(tmp_path):
                                               loop=loop), tmp_path / "a", progress=False)  # fmt: skip
     with pytest.raises(ValueError, match=r"pretrain-vpm: the latent cache .*/c holds windows of 1 frame"):
         pretrain_vpm(PretrainVPMConfig(init=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=2, loop=loop),
-                     tmp_path / "v")
+                     tmp_path / "v")  # fmt: skip
     vpm_and_cache(tmp_path / "clips", 4)  # a clip cache beside it, the one-frame cache as its held-out part
     with pytest.raises(ValueError, match=re.escape(f"pretrain-vpm: the latent cache {tmp_path / 'c'} holds windows")):
         pretrain_vpm(PretrainVPMConfig(init=str(tmp_path / "vpm"), latents=str(tmp_path / "clips" / "c"),
-                                       heldout_latents=str(tmp_path / "c"), heldout=2, loop=loop), tmp_path / "w")
+                                       heldout_latents=str(tmp_path / "c"), heldout=2, loop=loop),
+                     tmp_path / "w")  # fmt: skip
     with pytest.raises(ValueError, match="post-train: the latent cache .* holds windows of 1 frame"):
         post_train(PostTrainConfig(latents=str(tmp_path / "c"), heldout_latents=str(tmp_path / "c")), tmp_path / "p")
 
@@ -258,6 +260,25 @@ def test_closed_loop_evaluation_is_vampo_evaluate_s_headline(tmp_path):
     res = evaluate(EvaluateConfig(policy=str(tmp_path / "a" / "policy"), env=env, record=0, device="cpu"),
                    tmp_path / "e", progress=False)  # fmt: skip
     assert m["closed_loop_avg_len"] == res["avg_len"] and m["closed_loop_first"] == res["success_in_a_row"][0]
+
+
+@pytest.mark.slow
+def test_closed_loop_metrics_are_vampo_evaluate_s_for_a_head_that_finishes_subtasks(tmp_path):
+    """The hook's numbers equal `vampo evaluate`'s for the shipped suite head (the 2-step head above finishes
+    nothing, so there both are 0)."""
+    from vampo.data.text import SentenceEncoder
+    from vampo.envs.protocol import get_env
+    from vampo.envs.tabletop.environment import TabletopEval
+    from vampo.models.assets import load_shipped_policy
+    from vampo.pipeline.evaluate import EvaluateConfig, evaluate
+    from vampo.pipeline.train_agm import closed_loop_metrics
+
+    env = TabletopEval(num_chains=4, batch=4, chain_len=2, scenes=["A", "B", "C", "D"], suite="fixtures")
+    m = closed_loop_metrics(load_shipped_policy("suite"), env, get_env("tabletop"), 0, "fp32", SentenceEncoder())
+    res = evaluate(EvaluateConfig(policy="shipped:suite", env=env, record=0, device="cpu"), tmp_path / "e",
+                   progress=False)  # fmt: skip
+    assert m["closed_loop_first"] > 0
+    assert m == {"closed_loop_first": res["success_in_a_row"][0], "closed_loop_avg_len": res["avg_len"]}
 
 
 def test_closed_loop_settings_fail_before_the_run_folder(tmp_path):
@@ -309,3 +330,19 @@ def test_goal_noise_is_seeded_gaussian_and_changes_training(tmp_path):
     assert any(not torch.equal(weights["a"][k], weights["b"][k]) for k in weights["a"])
     with pytest.raises(ValueError, match="train-agm config key 'goal_noise' must be >= 0, got -0.1"):
         train_agm(replace(base, goal_noise=-0.1), tmp_path / "c2")
+
+
+def test_without_a_vpm_copy_the_policy_folder_names_the_vpm_it_was_trained_on(tmp_path):
+    import json
+
+    from vampo.models.policy import vpm_dir
+
+    vpm_and_cache(tmp_path, 4)
+    loop = LoopConfig(steps=1, batch_size=2, log_every=1, device="cpu", tensorboard=False, threads=1)
+    cfg = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "c"), heldout=0, save_vpm=False, loop=loop)
+    train_agm(cfg, tmp_path / "runs" / "a")
+    folder = tmp_path / "runs" / "a" / "policy"
+    assert not (folder / "vpm").exists()
+    assert json.loads((folder / "vampo_policy.json").read_text())["vpm"] == "../../../vpm"  # relative: the tree moves
+    assert vpm_dir(folder) == (tmp_path / "vpm").resolve()
+    VideoActionPolicy.from_pretrained(folder)  # loads its VPM through the reference

@@ -172,6 +172,11 @@ class GenerateCommand(Command):
         from vampo.envs.protocol import GenerateSettings, get_env
 
         env = get_env(args.env)
+        if args.scenes:  # `--scenes A B suite=fixtures`: nargs="+" swallows the KEY=VALUE that follow the scenes
+            args.overrides = [s for s in args.scenes if "=" in s] + list(args.overrides)
+            args.scenes = [s for s in args.scenes if "=" not in s]
+            if not args.scenes:
+                raise ValueError(f"--scenes: no scene name before {args.overrides[0]!r} (e.g. --scenes A B C D)")
         cls = GenerateSettings.choose(args.env)
         known = {f.name for f in dataclasses.fields(cls)}
         given = {}
@@ -337,8 +342,8 @@ COMMANDS: list[Command] = [
     StageCommand("evaluate", P + "evaluate", "EvaluateConfig", "evaluate",
                  "closed-loop evaluation: CALVIN's chain protocol (tabletop, real CALVIN) or per-task success",
                  env="evaluate", summary=_evaluate_summary,
-                 description="policy=shipped|expert|random|PATH, vpm=PATH, env.*=... (the environment's settings). "
-                 "Presets: evaluate_*.yaml, evaluate_<env>_*.yaml."),  # fmt: skip
+                 description="policy=shipped|shipped:suite|expert|random|PATH, vpm=PATH, env.*=... (the "
+                 "environment's settings). Presets: evaluate_*.yaml, evaluate_<env>_*.yaml."),  # fmt: skip
     StageCommand("er", P + "analyze", "AnalyzeERConfig", "analyze_er",
                  "effective rank of J = ∂a/∂v at evaluation states, per policy (Avg ER, Avg ERR, entropy ER)",
                  summary=_er_summary, group="analyze", group_help="analyses of trained policies (er: coupling)",

@@ -8,11 +8,12 @@
 
 Checkpoint folder: `vpm/` (VPM layout, with `text_encoder/` + `tokenizer/` for CLIP), `video_former/`, `agm/`
 (config.json + model.safetensors), `goal_encoder/` when the goal is OpenAI CLIP's (VPP) and `vampo_policy.json`
-(the `PolicyConfig`).
+(the `PolicyConfig`, and instead of `vpm/` optionally the key "vpm": a VPM folder's path relative to this one).
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,24 @@ from vampo.models.vpm import VideoPredictionModel
 VAMPO_POLICY_JSON = "vampo_policy.json"
 GOAL_ENCODER = "goal_encoder"
 _GOAL_KEYS = ("vocab_size", "context_length", "width", "heads", "layers", "embed_dim")
+
+
+def vpm_dir(path: str | Path) -> Path:
+    """The VPM folder of policy folder `path`: its own `vpm/`, else the folder its vampo_policy.json's key "vpm"
+    names (relative to `path`; written by `save_pretrained(save_vpm=False, vpm_ref=...)`)."""
+    path = Path(path)
+    if (path / "vpm").is_dir():
+        return path / "vpm"
+    meta_path = path / VAMPO_POLICY_JSON
+    ref = read_json(meta_path).get("vpm") if meta_path.is_file() else None
+    if ref is None:
+        raise FileNotFoundError(f"policy folder {path} has no vpm/ and its {VAMPO_POLICY_JSON} names no 'vpm' folder")
+    if not isinstance(ref, str) or not ref:
+        raise ValueError(f"{meta_path}: key 'vpm' must be a folder path, got {ref!r}")
+    target = (path / ref).resolve()
+    if not target.is_dir():
+        raise FileNotFoundError(f"{meta_path}: key 'vpm' names {ref!r}, and {target} is not a folder")
+    return target
 
 
 def _goal_config(raw: dict[str, Any], source: Path) -> dict[str, int]:
@@ -260,16 +279,22 @@ class VideoActionPolicy(nn.Module):
 
     # ----------------------------------------------------------------------------------- checkpoints
 
-    def save_pretrained(self, path: str | Path, save_vpm: bool = True) -> None:
-        """`path/vpm/`, `path/video_former/`, `path/agm/`, `path/vampo_policy.json`."""
+    def save_pretrained(self, path: str | Path, save_vpm: bool = True, vpm_ref: str | Path | None = None) -> None:
+        """`path/vpm/`, `path/video_former/`, `path/agm/`, `path/vampo_policy.json`. With `save_vpm=False`,
+        `vpm_ref` (the VPM folder these heads were trained on) is recorded as a path relative to `path` instead
+        of a copy, and `from_pretrained` loads it from there (one copy of an SVD-size VPM for many heads)."""
         path = Path(path)
+        meta: dict[str, Any] = {"format": META_FORMAT, "policy": config_to_dict(self.cfg)}
         if save_vpm:
             self.vpm.save_pretrained(path / "vpm")
+        elif vpm_ref is not None:
+            path.mkdir(parents=True, exist_ok=True)
+            meta["vpm"] = os.path.relpath(Path(vpm_ref).resolve(), path.resolve())
         save_module(path / "video_former", self.video_former, config_to_dict(self.cfg.video_former))
         save_module(path / "agm", self.agm, config_to_dict(self.cfg.agm))
         if self.goal_encoder is not None:
             save_module(path / GOAL_ENCODER, self.goal_encoder, self.goal_encoder.config())
-        write_json(path / VAMPO_POLICY_JSON, {"format": META_FORMAT, "policy": config_to_dict(self.cfg)})
+        write_json(path / VAMPO_POLICY_JSON, meta)
 
     @classmethod
     def from_pretrained(
@@ -298,7 +323,7 @@ class VideoActionPolicy(nn.Module):
             if diff:
                 raise ValueError(f"{path / sub / CONFIG}: does not match {VAMPO_POLICY_JSON} ({'; '.join(diff)})")
         if vpm is None:
-            vpm = VideoPredictionModel.from_pretrained(path / "vpm")
+            vpm = VideoPredictionModel.from_pretrained(vpm_dir(path))
         text = vpm.text_encoder_or(clip_path)
         goal_encoder = None
         if cfg.goal == "openai_clip":

@@ -55,7 +55,7 @@ def ablate(cfg: AblateConfig, out: str | Path) -> dict[str, Any]:
     from vampo.data.text import SentenceEncoder
     from vampo.eval.protocol import paired_bootstrap_diff
     from vampo.eval.video import latent_metrics
-    from vampo.models.policy import VideoActionPolicy
+    from vampo.models.policy import VideoActionPolicy, vpm_dir
     from vampo.models.vpm import VideoPredictionModel
     from vampo.pipeline.demo import (
         base_stage,
@@ -88,7 +88,7 @@ def ablate(cfg: AblateConfig, out: str | Path) -> dict[str, Any]:
         vpm_dirs = {}
         for i, (name, pt) in enumerate(post_cfgs.items()):
             t = time.time()
-            vpm_dirs[name] = post_train_stage(pt, base_dir / "vpm", cache, out / "variants" / name / "post_train")
+            vpm_dirs[name] = post_train_stage(pt, vpm_dir(base_dir), cache, out / "variants" / name / "post_train")
             run.log(i + 1, stage=f"post_train_{name}", wall_s=round(time.time() - t, 1))
 
         base = VideoActionPolicy.from_pretrained(base_dir).eval()

@@ -107,8 +107,10 @@ def load_policies(cfg: AnalyzeERConfig) -> dict[str, VideoActionPolicy]:
     unknown = sorted(set(cfg.vpm) - set(cfg.policies))
     if unknown:
         raise ValueError(f"{STAGE} config key 'vpm': {unknown} name no policy (policies: {sorted(cfg.policies)})")
+    from vampo.models.assets import shipped_name
+
     for name, path in cfg.policies.items():
-        if path != "shipped" and not Path(path).is_dir():
+        if shipped_name(path) is None and not Path(path).is_dir():
             raise FileNotFoundError(f"{STAGE} config key 'policies.{name}': policy folder not found: {path} "
                                     "(or use shipped)")  # fmt: skip
     for name, path in cfg.vpm.items():

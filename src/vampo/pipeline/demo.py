@@ -48,7 +48,8 @@ class DemoConfig:
 
     # The environment of every part below (its data, evaluation and start states); `--env` picks its presets.
     env: str = "tabletop"
-    # The base video action policy: "shipped" (the packaged tiny tabletop policy), "build" (fine-tune `init_vpm` on
+    # The base video action policy: "shipped" (the packaged tiny tabletop policy), "shipped:suite" (its VPM with
+    # the demo suite's head, for env.suite=fixtures), "build" (fine-tune `init_vpm` on
     # this environment's clips with `base_vpm`, then a fresh Video Former + AGM with `base_agm`), or a policy folder.
     base: str = "shipped"
     # The VPM a "build" base is fine-tuned from ("shipped" = the packaged tabletop VPM, whose VAE also encodes the
@@ -110,15 +111,27 @@ def check_config(cfg: DemoConfig) -> None:
                          f">= 0; {cfg.evaluate.env.name} has no chains")  # fmt: skip
     if cfg.videos < 0 or cfg.val_every < 1 or cfg.val_limit < 0:
         raise ValueError("demo config keys 'videos', 'val_limit' must be >= 0 and 'val_every' >= 1")
-    if cfg.base not in ("shipped", "build") and not (Path(cfg.base) / "vampo_policy.json").is_file():
+    if cfg.base != "build" and _shipped_name(cfg.base) is None and not (Path(cfg.base) / "vampo_policy.json").is_file():
         raise FileNotFoundError(f"demo config key 'base': {cfg.base} is not a policy folder (no vampo_policy.json); "
-                                "use shipped, build, or a folder from `vampo train-agm`")  # fmt: skip
+                                "use shipped, shipped:suite, build, or a folder from `vampo train-agm`")  # fmt: skip
 
 
-def _shipped() -> Path:
+def _shipped_name(value: str) -> str | None:
+    from vampo.models.assets import shipped_name
+
+    return shipped_name(value)
+
+
+def _shipped(name: str = "tiny") -> Path:
     from vampo.models.assets import shipped_policy_dir
 
-    return shipped_policy_dir()
+    return shipped_policy_dir(name)
+
+
+def _vpm_of(policy: Path) -> Path:
+    from vampo.models.policy import vpm_dir
+
+    return vpm_dir(policy)
 
 
 # ---- stages: each skipped when finished under the same settings, resumed when interrupted ----------------------
@@ -167,8 +180,8 @@ def base_stage(cfg: DemoConfig, cache: tuple[Path, Path], out: Path) -> Path:
     from vampo.pipeline.train_agm import STAGE as TRAIN_AGM
     from vampo.pipeline.train_agm import train_agm
 
-    if cfg.base == "shipped":
-        return _shipped()
+    if _shipped_name(cfg.base) is not None:
+        return _shipped(_shipped_name(cfg.base))
     if cfg.base != "build":
         return Path(cfg.base)
     pv = replace(cfg.base_vpm, init=str(_init_vpm(cfg.init_vpm)), latents=str(cache[0]), heldout_latents=str(cache[1]))
@@ -181,13 +194,13 @@ def base_stage(cfg: DemoConfig, cache: tuple[Path, Path], out: Path) -> Path:
 
 def encoding_vpm(cfg: DemoConfig) -> Path:
     """The VPM whose VAE encodes the caches: the base policy's (a built base starts from `init_vpm`'s)."""
-    if cfg.base == "shipped":
-        return _shipped() / "vpm"
-    return _init_vpm(cfg.init_vpm) if cfg.base == "build" else Path(cfg.base) / "vpm"
+    if _shipped_name(cfg.base) is not None:
+        return _vpm_of(_shipped(_shipped_name(cfg.base)))
+    return _init_vpm(cfg.init_vpm) if cfg.base == "build" else _vpm_of(Path(cfg.base))
 
 
 def _init_vpm(init_vpm: str) -> Path:
-    path = _shipped() / "vpm" if init_vpm == "shipped" else Path(init_vpm)
+    path = _vpm_of(_shipped()) if _shipped_name(init_vpm) is not None else Path(init_vpm)
     if not (path / "unet").is_dir():
         raise FileNotFoundError(f"demo config key 'init_vpm': {path} is not a VPM folder (no unet/)")
     return path
@@ -360,7 +373,7 @@ def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
         data = timed("data", data_stage, cfg, out, encoder)
         cache = timed("encode", encode_stage, cfg, data, encoding_vpm(cfg), out)
         base_dir = timed("base", base_stage, cfg, cache, out)
-        post_dir = timed("post_train", post_train_stage, cfg.post_train, base_dir / "vpm", cache, out / "post_train")
+        post_dir = timed("post_train", post_train_stage, cfg.post_train, _vpm_of(base_dir), cache, out / "post_train")
         agm_dir = timed("train_agm", train_agm_stage, cfg.train_agm, post_dir, base_dir, cache, out / "agm")
 
         base = VideoActionPolicy.from_pretrained(base_dir).eval()
@@ -379,8 +392,10 @@ def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
                             cfg.long_chains) for name, p in policies.items()} if cfg.long_chains else {}  # fmt: skip
         er = timed("analyze_er", er_stage, cfg, policies, encoder, cache, out) if cfg.er.states > 0 else {}
 
-        base_label = {"shipped": "the shipped tiny policy", "build": f"built here ({cfg.env} clips: VPM fine-tuned "
-                      f"from {cfg.init_vpm}, a fresh AGM)"}.get(cfg.base, cfg.base)  # fmt: skip
+        base_label = {"shipped": "the shipped tiny policy", "shipped:tiny": "the shipped tiny policy",
+                      "shipped:suite": "the shipped suite policy (the tiny VPM, the demo suite's head)",
+                      "build": f"built here ({cfg.env} clips: VPM fine-tuned from {cfg.init_vpm}, a fresh AGM)",
+                      }.get(cfg.base, cfg.base)  # fmt: skip
         report = build_report(_benchmark(cfg, results), base_label, results, lat, act, er, cfg.latent_steps,
                               timed.walls, out, long)  # fmt: skip
         report["protocol"] = _protocol(cfg, results)

@@ -32,7 +32,8 @@ class EvaluateConfig:
 
     PRESET_STAGE = STAGE  # `preset: NAME` in a mapping of this config loads configs/{STAGE}_{NAME}.yaml
 
-    # "shipped" (the packaged tiny policy), "expert" or "random" (the references), or a policy folder.
+    # "shipped" (the packaged tiny policy, the full benchmark), "shipped:suite" (the demo suite's head on the same
+    # VPM), "expert" or "random" (the references), or a policy folder.
     policy: str = "shipped"
     # Replace the policy's VPM with this VPM folder (e.g. a post-trained one); None keeps the policy's own.
     vpm: str | None = None
@@ -48,7 +49,7 @@ class EvaluateConfig:
     # keeping its own instruction and proprioception. A policy that acts on what its VPM sees then fails.
     shuffle_features: bool = False
     # The dtype of the VPM's first step in control: "fp32", or "bf16" (autocast; 1.7× faster on a CPU with AVX512-BF16
-    # for the tiny VPM, features within 0.4 % of fp32; the Video Former and the AGM stay fp32).
+    # for the tiny VPM, 8× slower on one without bf16 units, features within 0.4 % of fp32; the heads stay fp32).
     feature_dtype: str = "fp32"
     # Where a learned policy runs: "auto" (CUDA when present), "cpu", "cuda" or "cuda:N". The environments stay on
     # the CPU; observations go to the policy's device and action chunks come back.
@@ -56,20 +57,22 @@ class EvaluateConfig:
 
 
 def load_policy(policy: str, vpm: str | None = None) -> Any:
-    """The shipped tiny policy or a policy folder, optionally with another VPM folder swapped in."""
-    from vampo.models.assets import load_shipped_policy
+    """A shipped policy ("shipped", "shipped:NAME") or a policy folder, optionally with another VPM folder swapped
+    in."""
+    from vampo.models.assets import load_shipped_policy, shipped_name
     from vampo.models.policy import VideoActionPolicy
     from vampo.models.vpm import VideoPredictionModel
 
+    name = shipped_name(policy)
+    if name is None and not Path(policy).is_dir():
+        raise FileNotFoundError(f"evaluate config key 'policy': folder not found: {policy} (or use shipped, "
+                                "shipped:suite, expert, random)")  # fmt: skip
     new_vpm = VideoPredictionModel.from_pretrained(vpm) if vpm is not None else None
-    if policy == "shipped":
-        p = load_shipped_policy()
+    if name is not None:
+        p = load_shipped_policy(name)
         if new_vpm is not None:
             p.vpm = new_vpm
         return p.eval()
-    if not Path(policy).is_dir():
-        raise FileNotFoundError(f"evaluate config key 'policy': folder not found: {policy} (or use shipped, "
-                                "expert, random)")  # fmt: skip
     return VideoActionPolicy.from_pretrained(policy, vpm=new_vpm)
 
 

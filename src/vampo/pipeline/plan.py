@@ -466,10 +466,13 @@ def _post_train_policy(cfg: Any, preset: str, vpm_arg: str | None, notes: list[s
         with _meta():
             policy = toy_policy(cfg.toy.size_cfg(), seed=cfg.loop.seed)
         return policy, f"toy denoiser ({_count(_tensors(policy, buffers=False)):,} params)", None
-    if value == "shipped":
-        from vampo.models.assets import shipped_policy_dir
+    from vampo.models.assets import shipped_name
 
-        src = _vpm_from_folder(shipped_policy_dir() / "vpm")
+    if shipped_name(value) is not None:
+        from vampo.models.assets import shipped_policy_dir
+        from vampo.models.policy import vpm_dir
+
+        src = _vpm_from_folder(vpm_dir(shipped_policy_dir(shipped_name(value))))
     else:
         src = _vpm_source("tiny" if value == "tiny_vpm" else value, "--vpm" if vpm_arg else "policy", "post-train")
     if placeholder:
@@ -765,11 +768,9 @@ def _plan_train_agm(cfg: Any, preset: str, vpm_arg: str | None, notes: list[str]
         raise ValueError(f"train-agm config key 'heldout' must be >= 0, got {cfg.heldout}")
     init_dir = None
     if cfg.init is not None:
-        from vampo.models.assets import shipped_policy_dir
+        from vampo.models.assets import policy_dir
 
-        init_dir = shipped_policy_dir() if cfg.init == "shipped" else Path(cfg.init)
-        if not init_dir.is_dir():
-            raise FileNotFoundError(f"train-agm config key 'init': policy folder not found: {init_dir}")
+        init_dir = policy_dir(cfg.init, "train-agm config key 'init'")
         meta_path = init_dir / VAMPO_POLICY_JSON
         pcfg = config_from_json(PolicyConfig, read_meta_json(meta_path, "policy"), str(meta_path), "policy.")
     else:

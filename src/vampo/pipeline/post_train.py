@@ -101,10 +101,13 @@ def build_policy(cfg: PostTrainConfig) -> nn.Module:
         with torch.random.fork_rng():
             torch.manual_seed(cfg.loop.seed)
             return VideoPredictionModel.from_config(vpm_preset("tiny"), with_vae=False)
-    if cfg.policy == "shipped":
-        from vampo.models.assets import shipped_policy_dir
+    from vampo.models.assets import shipped_name
 
-        path = shipped_policy_dir() / "vpm"
+    if shipped_name(cfg.policy) is not None:  # the shipped policies share one VPM
+        from vampo.models.assets import shipped_policy_dir
+        from vampo.models.policy import vpm_dir
+
+        path = vpm_dir(shipped_policy_dir(shipped_name(cfg.policy)))
     else:
         path = Path(cfg.policy)
     if not path.is_dir():

@@ -49,7 +49,8 @@ class TrainAGMConfig(CacheStageConfig):
     # Policy (Video Former + AGM) preset: tiny, tiny_pooled, tiny_coarse, vpp. None = `tiny` for a fresh init, and
     # the stored architecture of `init` when fine-tuning (given with `init`, it must match that folder's config).
     policy: str | None = None
-    # Copy the VPM into OUT/policy/vpm (a self-contained policy folder; turn off at SVD scale).
+    # Copy the VPM into OUT/policy/vpm (a self-contained policy folder); false: OUT/policy/vampo_policy.json names
+    # the `vpm` folder instead (relative to OUT/policy), one copy of an SVD-size VPM for every head trained on it.
     save_vpm: bool = True
     # Extract first-step features once per training window (one seeded x_T each) instead of rerunning the
     # frozen VPM every step: at tiny scale the VPM forward is 5× the cost of the Video Former + AGM step. The
@@ -83,8 +84,8 @@ class TrainAGMConfig(CacheStageConfig):
     # A policy folder whose `goal_encoder/` (VPP's OpenAI CLIP text tower, e.g. a `vampo convert vpp` output) a
     # fresh head with goal "openai_clip" (the vpp preset) embeds its goals with; None otherwise.
     goal_encoder: str | None = None
-    # A policy folder, or "shipped", whose Video Former + AGM weights start training (the demo retrains the
-    # base AGM on post-trained features this way); None = a fresh init of preset `policy`.
+    # A policy folder, or "shipped" / "shipped:suite", whose Video Former + AGM weights start training (the demo
+    # retrains the base AGM on post-trained features this way); None = a fresh init of preset `policy`.
     init: str | None = None
     # Std of Gaussian noise added to each element of a training sample's goal vector, fresh every step (0: none).
     # The suite's unseen evaluation sentences lie 0.53 (up to 0.79) from their task's nearest training paraphrase
@@ -303,11 +304,9 @@ def _with_density(preset: PolicyConfig, cfg: TrainAGMConfig) -> PolicyConfig:
 def build_policy(cfg: TrainAGMConfig, vpm: VideoPredictionModel, device: torch.device) -> VideoActionPolicy:
     """The policy to train: `cfg.init` loaded as it is (architecture and heads), or preset `cfg.policy`, fresh."""
     if cfg.init is not None:
-        from vampo.models.assets import shipped_policy_dir
+        from vampo.models.assets import policy_dir
 
-        src = shipped_policy_dir() if cfg.init == "shipped" else Path(cfg.init)
-        if not src.is_dir():
-            raise FileNotFoundError(f"train-agm config key 'init': policy folder not found: {src}")
+        src = policy_dir(cfg.init, "train-agm config key 'init'")
         # a named preset (with the density keys, which a preset like `suite` sets) must match init's
         expected = None if cfg.policy is None else _with_density(policy_preset(cfg.policy), cfg)
         try:
@@ -436,6 +435,7 @@ def train_agm(
         use_eval = bool(held) or env is not None
         metrics = trainer.fit(trainer.supervised(loss_fn), evaluate if use_eval else None, resume=resume)
         if sr.info.is_main:
-            policy.save_pretrained(out / "policy", save_vpm=cfg.save_vpm)  # the heads hold the EMA (when on)
+            # the heads hold the EMA (when on); without a VPM copy the folder names cfg.vpm
+            policy.save_pretrained(out / "policy", save_vpm=cfg.save_vpm, vpm_ref=cfg.vpm)
         sr.run.finish()
     return metrics

@@ -1,0 +1,14 @@
+data: /work/runs/fx/validation
+vae: src/vampo/assets/tiny_policy/vpm
+image_size: 0
+num_frames: 8
+frame_stride: 4
+action_chunk: 10
+annotated_only: true
+pad_end: false
+gripper: true
+shard_size: 256
+batch_size: 32
+every: 4
+limit: 0
+device: auto
