@@ -64,3 +64,7 @@ def test_shipped_suite_policy_is_the_tiny_vpm_with_the_suite_head():
     policy = assets.load_shipped_policy("suite")  # raises naming every field that differs from SUITE_POLICY
     assert policy.cfg == assets.SUITE_POLICY and (policy.cfg.agm.p_mean, policy.cfg.agm.p_std) == (0.0, 2.0)
     assert assets.policy_dir("shipped:suite", "k") == assets.SUITE_POLICY_DIR
+    from vampo.pipeline.encode import _vpm_folder  # `vampo encode vae=src/vampo/assets/suite_policy` finds the VAE
+
+    assert _vpm_folder(assets.SUITE_POLICY_DIR) == (assets.TINY_POLICY_DIR / "vpm").resolve()
+    assert _vpm_folder(assets.TINY_POLICY_DIR) == assets.TINY_POLICY_DIR / "vpm"

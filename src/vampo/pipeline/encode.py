@@ -79,8 +79,14 @@ class _Subsample(Dataset):
 
 
 def _vpm_folder(path: Path) -> Path | None:
-    """The VPM folder `path` names: itself (unet/ + vae/), a policy folder's `vpm/`, or None for a bare VAE."""
-    for folder in (path, path / "vpm"):
+    """The VPM folder `path` names: itself (unet/ + vae/), a policy folder's `vpm/` or the VPM its
+    vampo_policy.json names (`"vpm"`), or None for a bare VAE."""
+    from vampo.models.policy import VAMPO_POLICY_JSON, vpm_dir
+
+    candidates = [path, path / "vpm"]
+    if not (path / "vpm").is_dir() and (path / VAMPO_POLICY_JSON).is_file():
+        candidates.append(vpm_dir(path))  # a policy folder without a copy: its error names a dangling reference
+    for folder in candidates:
         if (folder / "vae").is_dir() and ((folder / "unet").is_dir() or (folder / "vampo_vpm.json").is_file()):
             return folder
     return None
