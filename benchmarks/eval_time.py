@@ -1,7 +1,7 @@
 """Where the closed-loop evaluation's time goes: `vampo evaluate`'s loop on the demo suite, split by part.
 
-Runs the tabletop chains of `env.suite=fixtures` (scenes A–D) with a policy (default `shipped:suite`, else
-`shipped`) through the same factory `vampo evaluate` uses, with timers wrapped around the parts of one policy
+Runs the tabletop chains of `env.suite=fixtures` (scenes A–D) with a policy (default `shipped:suite`)
+through the same factory `vampo evaluate` uses, with timers wrapped around the parts of one policy
 call — the VAE encode of both cameras, the VPM's first step, the Video Former, the AGM's sampler — and around the
 env's physics and rendering. Prints one JSON line: wall seconds in all and per part, policy calls, env steps.
 
@@ -14,14 +14,13 @@ import argparse
 import json
 import time
 from collections import defaultdict
-from collections.abc import Callable
 from typing import Any
 
 import torch
 
 
-def _timed(owner: Any, name: str, totals: dict[str, float], counts: dict[str, int], label: str) -> Callable:
-    """Replace `owner.name` by a wrapper adding its wall time to totals[label]; returns the original."""
+def _timed(owner: Any, name: str, totals: dict[str, float], counts: dict[str, int], label: str) -> None:
+    """Replace `owner.name` by a wrapper adding its wall time to totals[label] and a call to counts[label]."""
     orig = getattr(owner, name)
 
     def wrapper(*args, **kwargs):
@@ -33,7 +32,6 @@ def _timed(owner: Any, name: str, totals: dict[str, float], counts: dict[str, in
             counts[label] += 1
 
     setattr(owner, name, wrapper)
-    return orig
 
 
 def main() -> None:
