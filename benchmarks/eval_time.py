@@ -5,7 +5,8 @@ through the same factory `vampo evaluate` uses, with timers wrapped around the p
 call — the VAE encode of both cameras, the VPM's first step, the Video Former, the AGM's sampler — and around the
 env's physics and rendering. Prints one JSON line: wall seconds in all and per part, policy calls, env steps.
 
-    python benchmarks/eval_time.py --chains 100 --batch 100 [--policy DIR] [--feature-dtype bf16] [--quick]
+    python benchmarks/eval_time.py --chains 100 --batch 100 [--policy DIR] [--feature-dtype bf16] [--clips-per-call 0]
+        [--quick]
 """
 
 from __future__ import annotations
@@ -44,6 +45,8 @@ def main() -> None:
     ap.add_argument("--chain-len", type=int, default=5)
     ap.add_argument("--max-steps", type=int, default=360, help="per subtask (CALVIN: 360)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--clips-per-call", type=int, default=None,
+                    help="VideoActionPolicy.cpu_clips_per_call (0: one UNet call per batch)")  # fmt: skip
     ap.add_argument("--quick", action="store_true", help="4 one-subtask chains of 40 steps (well under a minute)")
     args = ap.parse_args()
     if args.quick:
@@ -67,6 +70,8 @@ def main() -> None:
     _timed(render.Renderer, "render", totals, counts, "render")
 
     policy = load_policy(args.policy)
+    if args.clips_per_call is not None:
+        policy.cpu_clips_per_call = args.clips_per_call
     from vampo.data.text import SentenceEncoder
 
     factory = policy_factory(policy, SentenceEncoder(), args.seed, feature_dtype=args.feature_dtype)
@@ -79,7 +84,8 @@ def main() -> None:
     accounted = totals["policy_call"] + totals["physics"] + totals["render"]
     print(json.dumps({
         "policy": args.policy, "chains": args.chains, "batch": args.batch, "feature_dtype": args.feature_dtype,
-        "threads": args.threads, "wall_s": round(wall, 2), "parts_s": parts,
+        "threads": args.threads, "clips_per_call": policy.cpu_clips_per_call, "wall_s": round(wall, 2),
+        "parts_s": parts,
         "rest_s": round(wall - accounted, 2), "policy_calls": counts["policy_call"], "env_steps": counts["physics"],
         "avg_len": outcome.summary["avg_len"],
     }))  # fmt: skip

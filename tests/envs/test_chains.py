@@ -22,6 +22,10 @@ def test_expert_through_the_protocol_scores_close_to_n(seqs):
     assert all(a >= b for a, b in zip(s["success_in_a_row"], s["success_in_a_row"][1:], strict=False))
     # a chain attempts subtasks up to and including its first failure
     assert sum(t["attempts"] for t in res.per_task.values()) == sum(min(c.completed + 1, 5) for c in res.chains)
+    # results.json keeps each attempted subtask's steps: a success inside the budget, a failure exactly at it
+    for c, j in zip(res.chains, res.to_json()["chains"], strict=True):
+        assert j["steps"] == c.steps and len(c.steps) == min(c.completed + 1, 5)
+        assert all(0 < t < 360 for t in c.steps[: c.completed]) and all(t == 360 for t in c.steps[c.completed :])
 
 
 def test_random_policy_scores_near_zero(seqs):

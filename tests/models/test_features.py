@@ -71,6 +71,20 @@ def test_two_cameras_concatenate_along_tokens(tiny_vpm, make_cond):
     assert feature_tokens(torch.zeros(3, 8, 96, 16, 16)).shape == (3, 8, 256, 96)
 
 
+@pytest.mark.parametrize("clips", [1, 4, 5])
+def test_clips_per_call_gives_the_features_of_one_call(tiny_vpm, make_cond, clips):
+    """The UNet on slices of the 6 clips (2 cameras × 3), from x_T drawn for all first: the same tokens, and the
+    generator left where one call leaves it (the AGM's noise after it is unchanged)."""
+    cond = make_cond(3)
+    cams = [cond["first_latent"], torch.randn(3, 4, 16, 16)]
+    g1, g2 = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        one = camera_tokens(tiny_vpm, cams, cond["text"], g1, pool=4)
+        sliced = camera_tokens(tiny_vpm, cams, cond["text"], g2, pool=4, clips_per_call=clips)
+    torch.testing.assert_close(sliced, one, rtol=1e-5, atol=1e-5)
+    assert torch.equal(torch.randn(4, generator=g1), torch.randn(4, generator=g2))
+
+
 def test_pooled_tokens_are_cell_means(tiny_vpm, make_cond):
     """feature_pool p: token (cam, r, c) is the mean of the p × p cell at rows r·p…, columns c·p… of that map."""
     feats = torch.randn(2, 3, 5, 8, 8)

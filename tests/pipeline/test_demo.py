@@ -15,6 +15,21 @@ from vampo.pipeline.report import ROWS
 from vampo.train import RunFolderError
 
 
+def test_full_preset_is_the_demo_suite_and_benchmark_the_whole_benchmark():
+    """`--preset full` post-trains and evaluates on the suite's scenes with the suite head; `benchmark` keeps ABC→D."""
+    from vampo.pipeline.demo import check_config
+
+    full = load_config(DemoConfig, "full", stage="demo")
+    check_config(full)
+    assert full.base == "shipped:suite" and full.evaluate.env.suite == full.train_data.suite == "fixtures"
+    assert set(full.evaluate.env.scenes) <= set(full.train_data.scenes)  # D→D-like: the scenes it was trained on
+    assert full.evaluate.env.num_chains >= 200  # the issue's chains per row
+    assert full.train_data.seed not in (3, 5)  # not the head's own training (seed 3) or validation (5) chains
+    bench = load_config(DemoConfig, "benchmark", stage="demo")
+    check_config(bench)
+    assert bench.base == "shipped" and bench.evaluate.env.suite == "all" and bench.evaluate.env.scenes == ["D"]
+
+
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")

@@ -43,7 +43,11 @@ class EvalResult:
         return {
             **self.summary,
             "per_task": self.per_task,
-            "chains": [{"scene": c.scene, "chain": list(c.chain), "completed": c.completed} for c in self.chains],
+            # steps: env steps of each attempted subtask (a failed one ran out of max_steps), for the step budget
+            "chains": [
+                {"scene": c.scene, "chain": list(c.chain), "completed": c.completed, "steps": c.steps}
+                for c in self.chains
+            ],
         }
 
 
@@ -129,8 +133,6 @@ def run_chains(
         t["success_rate"] = t["successes"] / t["attempts"]
     videos = [np.stack([f[i] for f in frames]) for i in range(min(record, n))] if record else []
     return EvalResult(results, summary, dict(sorted(per_task.items())), videos)
-
-
 
 
 class ChainTally:

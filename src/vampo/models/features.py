@@ -170,16 +170,27 @@ def camera_tokens(
     generator: torch.Generator | None = None,
     num_frames: int | None = None,
     pool: int = 1,
+    clips_per_call: int = 0,
 ) -> Tensor:
     """First-step tokens of several cameras, batched through the VPM and concatenated along tokens.
 
     first_latents: one (B, C, h, w) scaled latent per camera (static first); text (B, L, D_text).
     Returns (B, F, n_cams·(h_f/pool)·(w_f/pool), C_feat): each map average-pooled over pool × pool cells.
-    Each camera gets its own x_T draw.
+    Each camera gets its own x_T draw. `clips_per_call` > 0 runs the UNet on at most that many of the n·B clips at
+    a time, from the x_T drawn for all of them first: the same features (and draws) as one call, for less memory
+    traffic — on CPUs the cost per clip grows with the batch once activations outgrow the caches (docs/design.md).
     """
     n = len(first_latents)
     b = first_latents[0].shape[0]
     cond = vpm.make_cond(torch.cat(first_latents, dim=0), text.repeat(n, 1, 1))  # camera-major (n·B, …)
-    out = first_step(vpm, cond, generator, num_frames=num_frames, features_only=True)
-    tokens = feature_tokens(pool_features(out.features, pool))  # (n·B, F, h·w / pool², C)
+    if clips_per_call <= 0 or n * b <= clips_per_call:
+        feats = first_step(vpm, cond, generator, num_frames=num_frames, features_only=True).features
+    else:
+        x = vpm.initial_noise(n * b, generator, num_frames)
+        feats = torch.cat([
+            first_step(vpm, {k: v[i : i + clips_per_call] for k, v in cond.items()}, x=x[i : i + clips_per_call],
+                       features_only=True).features
+            for i in range(0, n * b, clips_per_call)
+        ])  # fmt: skip
+    tokens = feature_tokens(pool_features(feats, pool))  # (n·B, F, h·w / pool², C)
     return torch.cat(tokens.split(b, dim=0), dim=2)  # (B, F, n·h·w, C)

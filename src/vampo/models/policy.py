@@ -139,6 +139,11 @@ class VideoActionPolicy(nn.Module):
     tokenizer (the same BPE vocabulary).
     """
 
+    # On CPU the VPM's first step runs on at most this many clips at a time (cameras × envs; 0: all at once): the
+    # same features, per env 2.2× cheaper than one 128-clip call and 1.2× than a 32-clip one for the tiny VPM on 2
+    # cores, where the activations of a big batch outgrow the caches (docs/design.md §12). A GPU takes the whole batch.
+    cpu_clips_per_call: int = 8
+
     def __init__(
         self,
         vpm: VideoPredictionModel,
@@ -212,10 +217,10 @@ class VideoActionPolicy(nn.Module):
         """First-step VPM tokens (B, F, n_cams·h·w / feature_pool², C_feat), float32; the VPM runs without gradients,
         under `autocast` (e.g. torch.bfloat16: faster where the CPU or GPU has bf16 units) when given."""
         dev = first_latents[0].device.type
+        clips = self.cpu_clips_per_call if dev == "cpu" else 0
         with torch.no_grad(), torch.autocast(dev, dtype=autocast or torch.bfloat16, enabled=autocast is not None):
-            return camera_tokens(
-                self.vpm, first_latents, text_tokens, generator, self.cfg.video_former.num_frames, self.cfg.feature_pool
-            ).float()
+            return camera_tokens(self.vpm, first_latents, text_tokens, generator, self.cfg.video_former.num_frames,
+                                 self.cfg.feature_pool, clips).float()  # fmt: skip
 
     @property
     def uses_proprio(self) -> bool:

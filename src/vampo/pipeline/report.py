@@ -206,7 +206,7 @@ def _plot_per_task(results: dict[str, dict[str, Any]], out: Path) -> str | None:
     tasks = sorted({t for r in results.values() for t in r["per_task"]})
     if not tasks:
         return None
-    fig, ax = plt.subplots(figsize=(6.5, 0.22 * len(tasks) + 1.2))
+    fig, ax = plt.subplots(figsize=(6.5, 0.22 * len(tasks) + 1.5))
     h = 0.8 / len(ROWS)
     for k, name in enumerate(ROWS):
         pt = results[name]["per_task"]
@@ -225,7 +225,8 @@ def _plot_per_task(results: dict[str, dict[str, Any]], out: Path) -> str | None:
         ax.text(0.5, 0.5, "no task completed by any variant", transform=ax.transAxes, ha="center", va="center",
                 color="#d62728", fontsize=11)  # fmt: skip
     ax.set_xlabel("success rate of attempted (sub)tasks")
-    ax.legend(fontsize=7, loc="lower right")
+    # above the axes: inside, it covers the bars of whichever task sits in its corner
+    ax.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(ROWS), frameon=False)
     ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
     fig.savefig(out / "per_task_success.png", dpi=120)
