@@ -2,7 +2,8 @@
 # scenes A–D, trained and evaluated on the same scenes as CALVIN's D→D). From the shipped suite policy (the tiny VPM +
 # the suite head): 48 new expert chains of the suite (seed 11) + 8 held-out ones, GRPO on the VPM, the AGM retrained
 # on the post-trained features (from the base heads, with the head's goal noise), and the three rows evaluated on
-# the same 200 chains with the same policy noise. `--preset benchmark` is the same on the whole benchmark's ABC→D.
+# the same 200 chains with the same policy noise: 38 min 38 s on 2 CPU cores (docs/results.md, "The demo suite").
+# `--preset benchmark` is the same on the whole benchmark's ABC→D.
 # Stage blocks start from the stage presets (`preset:`) and change only what the demo needs.
 env: tabletop
 base: shipped:suite
