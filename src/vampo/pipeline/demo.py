@@ -200,7 +200,8 @@ def encoding_vpm(cfg: DemoConfig) -> Path:
 
 
 def _init_vpm(init_vpm: str) -> Path:
-    path = _vpm_of(_shipped()) if _shipped_name(init_vpm) is not None else Path(init_vpm)
+    name = _shipped_name(init_vpm)
+    path = _vpm_of(_shipped(name)) if name is not None else Path(init_vpm)
     if not (path / "unet").is_dir():
         raise FileNotFoundError(f"demo config key 'init_vpm': {path} is not a VPM folder (no unet/)")
     return path
