@@ -28,6 +28,9 @@ def test_full_preset_is_the_demo_suite_and_benchmark_the_whole_benchmark():
     bench = load_config(DemoConfig, "benchmark", stage="demo")
     check_config(bench)
     assert bench.base == "shipped" and bench.evaluate.env.suite == "all" and bench.evaluate.env.scenes == ["D"]
+    # Both shipped heads were trained on windows starting at every frame (pad_end); a retrain on windows that stop
+    # (F − 1)·s frames before each subtask's end never sees how a subtask ends, and unlearns it (docs/results.md).
+    assert full.encode.pad_end and bench.encode.pad_end
 
 
 @pytest.fixture(scope="module")

@@ -43,3 +43,27 @@ def test_fixture_suite_and_policy_options(tmp_path):
         evaluate(load_config(EvaluateConfig, None, ["policy=expert", "execute=2"]), tmp_path / "x", progress=False)
     with pytest.raises(ValueError, match="env.suite"):
         evaluate(load_config(EvaluateConfig, None, ["env.suite=blocks"]), tmp_path / "y", progress=False)
+
+
+def test_batches_in_worker_processes_match_one_process(tmp_path):
+    """env.workers=2 forks one process per batch: with one thread each, the same chains, steps and videos as the
+    batches run one after another in this process at one thread."""
+    import torch
+
+    from vampo.train import torch_threads
+
+    args = ["policy=shipped:suite", "env.suite=fixtures", "env.scenes=[A,B]", "env.num_chains=4", "env.batch=2",
+            "env.max_steps=20", "record=3"]  # fmt: skip
+    with torch_threads(1):
+        one = evaluate(load_config(EvaluateConfig, "smoke", args, stage="evaluate"), tmp_path / "one", progress=False)
+    with torch_threads(2):
+        two = evaluate(load_config(EvaluateConfig, "smoke", [*args, "env.workers=2"], stage="evaluate"),
+                       tmp_path / "two", progress=False)  # fmt: skip
+        assert torch.get_num_threads() == 2  # the workers' thread count stays in the workers
+    assert two["chains"] == one["chains"] and two["avg_len"] == one["avg_len"]
+    gifs = ["chain_00.gif", "chain_01.gif", "chain_02.gif"]  # record=3: both of batch 0, the first of batch 1
+    assert sorted(p.name for p in (tmp_path / "two" / "videos").iterdir()) == gifs
+    for name in gifs:  # the frames follow every action: the same trajectories, not only the same outcome
+        assert (tmp_path / "two" / "videos" / name).read_bytes() == (tmp_path / "one" / "videos" / name).read_bytes()
+    with pytest.raises(ValueError, match="env.workers must be >= 0"):
+        evaluate(load_config(EvaluateConfig, None, ["policy=expert", "env.workers=-1"]), tmp_path / "x", progress=False)

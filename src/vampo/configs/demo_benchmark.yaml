@@ -7,8 +7,9 @@ base: shipped
 threads: 2
 train_data: {episodes: 48, chain_len: 5, seed: 0}
 val_data: {episodes: 8, chain_len: 5, seed: 1}
-# The base VPM's clip: 8 frames 4 env steps apart; every 8th window (neighbours overlap in 7 of 8 frames).
-encode: {num_frames: 8, frame_stride: 4, action_chunk: 10, every: 8, shard_size: 256, batch_size: 32}
+# The base VPM's clip: 8 frames 4 env steps apart; a window at every 16th frame, to each subtask's end (pad_end, as
+# the shipped head's training windows: the AGM retrain must see how subtasks end).
+encode: {num_frames: 8, frame_stride: 4, action_chunk: 10, every: 16, pad_end: true, shard_size: 256, batch_size: 32}
 val_every: 8
 heldout: 32
 latent_steps: 10  # the GRPO schedule (first σ 700 = the feature-extraction σ)

@@ -59,12 +59,14 @@ def run_chains(
     record: int = 0,
     progress: bool = True,
     observer: Observer | None = None,
+    position: int = 0,
 ) -> EvalResult:
     """Run every (scene, start state, chain) with `controller` in `env`; returns chain results and the summary.
 
     `env`: a VecEnv with one env per sequence and an `.oracle` (`TabletopVecEnv.for_sequences`, `CalvinVecEnv`).
     `observer(obs, state, action)` sees every step before it is executed (action (N, 7)) and, after the last
-    one, the final observation with action None — how expert rollouts are recorded into a dataset.
+    one, the final observation with action None — how expert rollouts are recorded into a dataset. `position`:
+    the progress bar's line (batches evaluated side by side in worker processes each keep their own).
     """
     if not sequences:
         raise ValueError("no evaluation sequences given")
@@ -86,7 +88,7 @@ def run_chains(
     controller.begin(sub_start, [c[0] for c in chains], active.copy())
     queue = ChunkQueue(n)
     frames: list[np.ndarray] = []
-    bar = tqdm(total=int(lengths.sum()), desc="subtasks", disable=not progress, leave=False)
+    bar = tqdm(total=int(lengths.sum()), desc="subtasks", disable=not progress, leave=False, position=position)
     while active.any():
         state = env.get_state()
         queue.refill(controller, obs, state, active)

@@ -334,8 +334,10 @@ class StageTimer:
 def _benchmark(cfg: DemoConfig, results: dict[str, dict[str, Any]]) -> str:
     base, ev = results["base"], cfg.evaluate.env
     if base["metric"] == "chains":
-        scenes = "".join(getattr(ev, "scenes", [])) or base.get("benchmark", cfg.env)
-        return f"vampo {cfg.env} (CALVIN protocol), scene {scenes}"
+        scenes = list(getattr(ev, "scenes", []))
+        plural = "s" if len(scenes) > 1 else ""
+        where = f"scene{plural} {'/'.join(scenes)}" if scenes else base.get("benchmark", cfg.env)
+        return f"vampo {cfg.env} (CALVIN protocol), {where}"
     return (f"{cfg.env} ({len(base['tasks'])} tasks × {base['episodes_per_task']} seeded episodes, "
             f"{base['max_steps']} steps)")  # fmt: skip
 

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from vampo.envs.chains import ChainTally, run_chains
+from vampo.envs.parallel import map_batches, resolve_workers
 from vampo.envs.protocol import EvalOutcome, EvalSettings, PolicyFactory, RandomController
 from vampo.envs.tabletop.experts import ExpertController
 from vampo.envs.tabletop.generate import TabletopGenerate, generate_split
@@ -37,6 +38,12 @@ class TabletopEval(EvalSettings):
     max_steps: int = 360
     # Chains stepped together in one vectorised env (one batched policy call per control step).
     batch: int = 100
+    # Batches evaluated at once, each in a forked worker process with torch threads // workers threads (CPU
+    # policies only); 0: one per torch thread on CPU, 1 on a GPU. On 2 cores two 1-thread workers ran 1.5× the
+    # chains per second of one 2-thread process (docs/design.md §12). Every batch's controller starts from the same
+    # seed either way, so a batch's chains and noise do not depend on it (its floats may, in the last bits, on the
+    # thread count).
+    workers: int = 1
     # Frame sizes of the env cameras (the tiny policy's VAE resizes to its own input size).
     image_size: int = 64
     gripper_size: int = 32
@@ -48,6 +55,8 @@ class TabletopEval(EvalSettings):
         for key in ("num_chains", "chain_len", "max_steps", "batch", "image_size", "gripper_size"):
             if getattr(self, key) < 1:
                 raise ValueError(f"env.{key} must be >= 1, got {getattr(self, key)}")
+        if self.workers < 0:
+            raise ValueError(f"env.workers must be >= 0 (0: one per torch thread on CPU), got {self.workers}")
         bad = [s for s in self.scenes if s not in SCENES]
         if bad or not self.scenes:
             raise ValueError(f"env.scenes: unknown {bad} (known: {sorted(SCENES)})")
@@ -72,8 +81,11 @@ class Tabletop:
 
         settings.validate()
         seqs = eval_sequences(settings.num_chains, settings.chain_len, settings.scenes, settings.seed, settings.suite)
+        starts = range(0, len(seqs), settings.batch)
         tally = ChainTally(record)
-        for start in range(0, len(seqs), settings.batch):
+
+        def run_batch(b: int) -> Any:
+            start = starts[b]
             part = seqs[start : start + settings.batch]
             if policy == "expert":
                 ctrl: Any = ExpertController([s for s, _, _ in part], noise=0.0, seed=seed)
@@ -82,7 +94,13 @@ class Tabletop:
             else:
                 ctrl = policy(len(part), partial(eval_instruction, paraphrases=settings.paraphrases))
             env = TabletopVecEnv.for_sequences(part, settings.image_size, settings.gripper_size)
-            tally.add(run_chains(ctrl, part, env, settings.max_steps, record=tally.videos_wanted, progress=progress))
+            videos = min(len(part), max(0, record - start))  # the first `record` chains, whichever batch holds them
+            return run_chains(ctrl, part, env, settings.max_steps, record=videos, progress=progress,
+                              position=b % workers)  # fmt: skip
+
+        workers = resolve_workers(settings.workers, len(starts))
+        for res in map_batches(run_batch, len(starts), workers):
+            tally.add(res)
         return tally.outcome(settings.chain_len)
 
     def generate(self, out: Path, settings: TabletopGenerate, encoder: Any = None, progress: bool = True,
