@@ -11,7 +11,7 @@ import torch
 from vampo.config import load_config
 from vampo.eval.video import latent_metrics
 from vampo.pipeline.demo import DemoConfig, demo
-from vampo.pipeline.report import ROWS
+from vampo.pipeline.report import CONTROL, ROWS
 from vampo.train import RunFolderError
 
 
@@ -44,24 +44,33 @@ def test_demo_smoke_report(smoke_run):
     out, report = smoke_run
     on_disk = json.loads((out / "report.json").read_text())
     assert on_disk["rows"] == report["rows"]
-    assert [r["name"] for r in report["rows"]] == list(ROWS)
+    names = [*ROWS, CONTROL]  # the smoke preset runs the retrain control too
+    assert [r["name"] for r in report["rows"]] == names
     for r in report["rows"]:
         sr = r["success_in_a_row"]
         assert len(sr) == 2 and all(a >= b for a, b in zip(sr, sr[1:], strict=False))
         assert r["avg_len"] == pytest.approx(sum(sr))  # Avg Len is the sum of the success-in-a-row fractions
         assert r["latent_l1"] > 0 and -1 <= r["latent_cos"] <= 1
         assert 1 <= r["avg_er"] and 0 < r["avg_err"] <= 1
-    base, post_vpm, post_both = report["rows"]
+    base, post_vpm, post_both, control = report["rows"]
     assert post_vpm["latent_l1"] == post_both["latent_l1"]  # the same post-trained VPM
+    assert control["latent_l1"] == base["latent_l1"] and control["agm"] == "retrained on base features"
     assert base["avg_er"] != post_both["avg_er"]  # the retrained AGM is another function of v
+    assert base["avg_er"] != control["avg_er"]  # the control's AGM was retrained too
+    assert set(report["avg_len_change"]) == set(names[1:])
+    paired = report["change_over_control"]  # post_vpm_post_agm − post_agm over the same chains
+    ctl, both = (r["avg_len"] for r in (control, post_both))
+    assert paired["mean_diff"] == pytest.approx(both - ctl, abs=1e-9)
     for rel in report["files"].values():
         assert (out / rel).is_file(), rel
     md = (out / "report.md").read_text()
-    assert "| `post_vpm_post_agm` |" in md and "success_in_a_row.png" in md
+    assert "| `post_vpm_post_agm` |" in md and "| `post_agm` |" in md and "success_in_a_row.png" in md
+    assert "- `post_vpm_post_agm` − `post_agm` Avg Len (what post-training adds" in md
     assert "| copy the first frame (no model) |" in md and "Protocol: " in md
     lc = report["long_chains"]  # the same rows on longer chains (L-CALVIN in the full preset)
-    assert lc["chain_len"] == 3 and [r["name"] for r in lc["rows"]] == list(ROWS)
-    assert all(len(r["success_in_a_row"]) == 3 for r in lc["rows"]) and set(lc["avg_len_change"]) == set(ROWS[1:])
+    assert lc["chain_len"] == 3 and [r["name"] for r in lc["rows"]] == names
+    assert all(len(r["success_in_a_row"]) == 3 for r in lc["rows"]) and set(lc["avg_len_change"]) == set(names[1:])
+    assert "change_over_control" in lc
     assert "## Chains of 3 (L-CALVIN)" in md
     # The post-trained VPM folder is complete (UNet + VAE), so `vampo evaluate vpm=` takes it as is.
     assert (out / "post_train" / "policy" / "vae" / "config.json").is_file()
@@ -69,7 +78,8 @@ def test_demo_smoke_report(smoke_run):
 
 def test_demo_rerun_skips_finished_stages(smoke_run):
     out, report = smoke_run
-    done = [out / "post_train" / "summary.json", out / "agm" / "policy" / "vampo_policy.json", out / "er" / "er.json"]
+    done = [out / "post_train" / "summary.json", out / "agm" / "policy" / "vampo_policy.json", out / "er" / "er.json",
+            out / "agm_control" / "policy" / "vampo_policy.json"]  # fmt: skip
     done += sorted((out / "eval").glob("*/results.json"))
     stamps = {p: p.stat().st_mtime_ns for p in done}
     again = demo(load_config(DemoConfig, "smoke", stage="demo"), out)

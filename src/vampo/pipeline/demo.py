@@ -4,10 +4,11 @@
       → AGM retrained on the post-trained VPM's first-step features → evaluate three variants → report
 
 Rows (docs/design.md §8): `base`; `post_vpm` (post-trained VPM + the original AGM); `post_vpm_post_agm`
-(post-trained VPM + the retrained AGM). Every row is evaluated on the same chains or episodes with the same policy
-noise, and the two VPMs are compared on the same held-out windows from the same x_T. The run folder holds one
-sub-folder per stage, each a run folder of its own; a re-run with the same --out skips finished stages and resumes
-interrupted ones, and refuses (naming the keys) when the settings changed.
+(post-trained VPM + the retrained AGM); with `control`, `post_agm` (the base VPM + the base AGM retrained the same
+way on its features: what the retrain does without post-training). Every row is evaluated on the same chains or episodes
+with the same policy noise, and the two VPMs are compared on the same held-out windows from the same x_T. The run
+folder holds one sub-folder per stage, each a run folder of its own; a re-run with the same --out skips finished
+stages and resumes interrupted ones, and refuses (naming the keys) when the settings changed.
 """
 
 from __future__ import annotations
@@ -30,14 +31,14 @@ from vampo.pipeline.encode import EncodeConfig
 from vampo.pipeline.evaluate import EvaluateConfig
 from vampo.pipeline.post_train import PostTrainConfig
 from vampo.pipeline.pretrain_vpm import PretrainVPMConfig
-from vampo.pipeline.report import ROWS, build_report, write_report_md
+from vampo.pipeline.report import CONTROL, ROWS, build_report, write_report_md
 from vampo.pipeline.train_agm import TrainAGMConfig
 from vampo.train import BOOKKEEPING, RunFolder, stage_status, torch_threads
 
 log = logging.getLogger(__name__)
 
 STAGE = "demo"
-__all__ = ["ROWS", "DemoConfig", "demo"]
+__all__ = ["CONTROL", "ROWS", "DemoConfig", "demo"]
 
 
 @dataclass
@@ -73,6 +74,9 @@ class DemoConfig:
     post_train: PostTrainConfig = field(default_factory=PostTrainConfig)
     # The AGM retrain on post-trained features, from the base AGM's heads (vpm/latents/init are filled in).
     train_agm: TrainAGMConfig = field(default_factory=TrainAGMConfig)
+    # Also run that retrain on the base VPM's features and evaluate it as row `post_agm`: a retrain changes the head
+    # by itself, so `post_vpm_post_agm − post_agm` is what post-training adds (one more retrain and evaluation).
+    control: bool = False
     # Closed-loop evaluation of every row (policy is filled in by the demo).
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
     # Chain environments: also evaluate every row on chains of this length, on the same seeds (10 = L-CALVIN);
@@ -378,6 +382,9 @@ def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
         base_dir = timed("base", base_stage, cfg, cache, out)
         post_dir = timed("post_train", post_train_stage, cfg.post_train, _vpm_of(base_dir), cache, out / "post_train")
         agm_dir = timed("train_agm", train_agm_stage, cfg.train_agm, post_dir, base_dir, cache, out / "agm")
+        if cfg.control:  # the same recipe, data and seed on the base VPM's features
+            control_dir = timed("train_agm_control", train_agm_stage, cfg.train_agm, _vpm_of(base_dir), base_dir,
+                                cache, out / "agm_control")  # fmt: skip
 
         base = VideoActionPolicy.from_pretrained(base_dir).eval()
         post_vpm = VideoPredictionModel.from_pretrained(post_dir).eval()
@@ -386,6 +393,8 @@ def demo(cfg: DemoConfig, out: str | Path) -> dict[str, Any]:
             "post_vpm": VideoActionPolicy.from_pretrained(base_dir, vpm=post_vpm).eval(),
             "post_vpm_post_agm": VideoActionPolicy.from_pretrained(agm_dir).eval(),
         }
+        if cfg.control:
+            policies[CONTROL] = VideoActionPolicy.from_pretrained(control_dir).eval()
         lat = timed("latent_metrics", heldout_visual, base.vpm, post_vpm, cache[1], cfg.heldout, cfg.latent_steps,
                     cfg.seed, cfg.videos, out / "videos")  # fmt: skip
         act = timed("action_mse", heldout_actions, policies, cache, cfg.heldout, cfg.seed)

@@ -1,8 +1,9 @@
 """Reports and plots: the demo's report.json (docs/design.md §8) and report.md for every environment, and the
 pictures the stages draw (GRPO curves, the ∂a/∂v spectrum).
 
-One row per model variant (`base`, `post_vpm`, `post_vpm_post_agm`), each evaluated on the same chains or episodes
-with the same policy noise, so row differences are paired. The headline follows the environment's metric: CALVIN's
+One row per model variant (`base`, `post_vpm`, `post_vpm_post_agm`, and with the demo's `control` the retrain
+control `post_agm`), each evaluated on the same chains or episodes with the same policy noise, so row differences
+are paired. The headline follows the environment's metric: CALVIN's
 success in a row and Avg Len for chain benchmarks, the mean over tasks of the per-task success for episode ones.
 """
 
@@ -13,9 +14,15 @@ from typing import Any
 
 import numpy as np
 
-ROWS = ("base", "post_vpm", "post_vpm_post_agm")
-VPM_OF = {"base": "base", "post_vpm": "post_vpm", "post_vpm_post_agm": "post_vpm"}  # row → its VPM's metrics
-COLORS = {"base": "#7f7f7f", "post_vpm": "#1f77b4", "post_vpm_post_agm": "#d62728"}
+ROWS = ("base", "post_vpm", "post_vpm_post_agm")  # the paper's Table 1
+# The retrain control: the same AGM retrain on the base VPM's features. A retrain moves the head by itself (a random
+# 0.3 % change of its weights moves Avg Len by a quarter of a subtask, docs/results.md), so `post_vpm_post_agm` is
+# read against this row as well as against `base`.
+CONTROL = "post_agm"
+VPM_OF = {"base": "base", "post_vpm": "post_vpm", "post_vpm_post_agm": "post_vpm", CONTROL: "base"}  # → its VPM
+AGM_OF = {"base": "base", "post_vpm": "base", "post_vpm_post_agm": "retrained on post-trained features",
+          CONTROL: "retrained on base features"}  # fmt: skip
+COLORS = {"base": "#7f7f7f", "post_vpm": "#1f77b4", "post_vpm_post_agm": "#d62728", CONTROL: "#ff7f0e"}
 CAPTIONS = {
     "success_in_a_row": "Tasks completed in a row",
     "latent_l1": "Held-out latent L1 per window (below the diagonal: the post-trained VPM is closer)",
@@ -24,6 +31,16 @@ CAPTIONS = {
     "er_spectrum": "Normalised cumulative singular values of ∂a/∂v",
     "per_task_success": "Success per task (attempted subtasks)",
 }
+
+
+def row_names(results: dict[str, Any]) -> list[str]:
+    """The rows present, in table order: the paper's three, then the control when it ran."""
+    return [n for n in (*ROWS, CONTROL) if n in results]
+
+
+def _offset(k: int, m: int, width: float) -> float:
+    """Centre of bar k of m side by side in a group."""
+    return (k - (m - 1) / 2) * width
 
 
 def _plt():
@@ -64,13 +81,14 @@ def build_report(benchmark: str, base: str, results: dict[str, dict[str, Any]], 
     from vampo.eval.protocol import paired_bootstrap_diff
 
     metric = results["base"]["metric"]
+    names = row_names(results)
     rows = []
-    for name in ROWS:
+    for name in names:
         r = results[name]
         row: dict[str, Any] = {
             "name": name,
             "vpm": "post-trained" if VPM_OF[name] != "base" else "base",
-            "agm": "retrained on post-trained features" if name == "post_vpm_post_agm" else "base",
+            "agm": AGM_OF[name],
             "latent_l1": lat[VPM_OF[name]]["l1"],
             "latent_cos": lat[VPM_OF[name]]["cos"],
         }
@@ -85,7 +103,7 @@ def build_report(benchmark: str, base: str, results: dict[str, dict[str, Any]], 
             row.update(avg_er=er[name]["avg_er"], avg_err=er[name]["avg_err"],
                        avg_entropy_er=er[name].get("avg_entropy_er"))  # fmt: skip
         rows.append(row)
-    change = {n: paired_bootstrap_diff(_units(results["base"]), _units(results[n])) for n in ROWS[1:]}
+    change = {n: paired_bootstrap_diff(_units(results["base"]), _units(results[n])) for n in names[1:]}
     report: dict[str, Any] = {
         "benchmark": benchmark,
         "env": results["base"]["env"],
@@ -102,15 +120,21 @@ def build_report(benchmark: str, base: str, results: dict[str, dict[str, Any]], 
         "latent_steps": latent_steps,
         "stage_wall_s": walls,
     }
+    if CONTROL in results:  # what post-training adds beyond the retrain itself, paired the same way
+        report["change_over_control"] = paired_bootstrap_diff(_units(results[CONTROL]),
+                                                              _units(results["post_vpm_post_agm"]))  # fmt: skip
     if metric == "episodes":
         report["tasks"] = results["base"]["tasks"]
     if long:
         report["long_chains"] = {
             "chain_len": long["base"]["chain_len"],
             "rows": [{"name": n, "success_in_a_row": long[n]["success_in_a_row"], "avg_len": long[n]["avg_len"],
-                      "avg_len_ci95": long[n]["avg_len_ci95"], "num_chains": long[n]["num_chains"]} for n in ROWS],
-            "avg_len_change": {n: paired_bootstrap_diff(_units(long["base"]), _units(long[n])) for n in ROWS[1:]},
+                      "avg_len_ci95": long[n]["avg_len_ci95"], "num_chains": long[n]["num_chains"]} for n in names],
+            "avg_len_change": {n: paired_bootstrap_diff(_units(long["base"]), _units(long[n])) for n in names[1:]},
         }  # fmt: skip
+        if CONTROL in long:
+            report["long_chains"]["change_over_control"] = paired_bootstrap_diff(
+                _units(long[CONTROL]), _units(long["post_vpm_post_agm"]))  # fmt: skip
     report["files"] = plots(results, lat, out)
     return report
 
@@ -182,11 +206,11 @@ def _plot_success_in_a_row(results: dict[str, dict[str, Any]], out: Path) -> str
     """success_in_a_row.png: the paper's Table 1 as a picture."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.5, 3.4))
-    n = len(results["base"]["success_in_a_row"])
-    w = 0.8 / len(ROWS)
-    for k, name in enumerate(ROWS):
+    n, names = len(results["base"]["success_in_a_row"]), row_names(results)
+    w = 0.8 / len(names)
+    for k, name in enumerate(names):
         r = results[name]
-        ax.bar(np.arange(1, n + 1) + (k - 1) * w, r["success_in_a_row"], w, color=COLORS[name],
+        ax.bar(np.arange(1, n + 1) + _offset(k, len(names), w), r["success_in_a_row"], w, color=COLORS[name],
                label=f"{name} (Avg Len {r['avg_len']:.2f})")  # fmt: skip
     ax.set_xlabel("tasks completed in a row (≥ k)")
     ax.set_ylabel("fraction of chains")
@@ -206,16 +230,18 @@ def _plot_per_task(results: dict[str, dict[str, Any]], out: Path) -> str | None:
     tasks = sorted({t for r in results.values() for t in r["per_task"]})
     if not tasks:
         return None
-    fig, ax = plt.subplots(figsize=(6.5, 0.22 * len(tasks) + 1.5))
-    h = 0.8 / len(ROWS)
-    for k, name in enumerate(ROWS):
+    names = row_names(results)
+    fig, ax = plt.subplots(figsize=(6.5, 0.075 * len(names) * len(tasks) + 1.5))
+    h = 0.8 / len(names)
+    for k, name in enumerate(names):
         pt = results[name]["per_task"]
         vals = [pt[t]["success_rate"] if t in pt else np.nan for t in tasks]
         headline = results[name].get("avg_len", results[name].get("mean_success"))
-        ax.barh(np.arange(len(tasks)) + (k - 1) * h, vals, h, color=COLORS[name], label=f"{name} ({headline:.2f})")
+        ax.barh(np.arange(len(tasks)) + _offset(k, len(names), h), vals, h, color=COLORS[name],
+                label=f"{name} ({headline:.2f})")  # fmt: skip
         for j, t in enumerate(tasks):  # successes / attempts: a full bar may be 1 of 1
             if t in pt and pt[t]["successes"] > 0:
-                ax.text(vals[j] + 0.01, j + (k - 1) * h, f"{pt[t]['successes']}/{pt[t]['attempts']}",
+                ax.text(vals[j] + 0.01, j + _offset(k, len(names), h), f"{pt[t]['successes']}/{pt[t]['attempts']}",
                         va="center", fontsize=6)  # fmt: skip
     ax.set_yticks(range(len(tasks)))
     ax.set_yticklabels(tasks, fontsize=7)
@@ -226,7 +252,7 @@ def _plot_per_task(results: dict[str, dict[str, Any]], out: Path) -> str | None:
                 color="#d62728", fontsize=11)  # fmt: skip
     ax.set_xlabel("success rate of attempted (sub)tasks")
     # above the axes: inside, it covers the bars of whichever task sits in its corner
-    ax.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(ROWS), frameon=False)
+    ax.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(names), frameon=False)
     ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
     fig.savefig(out / "per_task_success.png", dpi=120)
@@ -249,7 +275,7 @@ def plots(results: dict[str, dict[str, Any]], lat: dict[str, Any], out: Path) ->
             files[key] = rel
     videos = sorted(p.relative_to(out).as_posix() for p in (out / "videos").glob("*.gif"))
     files.update({f"heldout_video_{i}": v for i, v in enumerate(videos)})
-    for name in ROWS:
+    for name in row_names(results):
         gifs = sorted((out / "eval" / name / "videos").glob("*.gif"))
         if gifs:
             files[f"rollout_video_{name}"] = gifs[0].relative_to(out).as_posix()
@@ -334,8 +360,11 @@ def _long_chains(report: dict[str, Any]) -> list[str]:
         sr = " | ".join(f"{x:.2f}" for x in r["success_in_a_row"])
         lines.append(f"| `{r['name']}` | {sr} | {r['avg_len']:.3f} [{ci[0]:.2f}, {ci[1]:.2f}] |")
     lines.append("")
-    for name, ch in lc["avg_len_change"].items():
-        lines.append(f"- `{name}` − `base` Avg Len on {lc['rows'][0]['num_chains']} chains of {n}: "
+    pairs = [(name, "base", ch) for name, ch in lc["avg_len_change"].items()]
+    if "change_over_control" in lc:
+        pairs.append(("post_vpm_post_agm", CONTROL, lc["change_over_control"]))
+    for name, ref, ch in pairs:
+        lines.append(f"- `{name}` − `{ref}` Avg Len on {lc['rows'][0]['num_chains']} chains of {n}: "
                      f"{ch['mean_diff']:+.3f}, 95 % paired interval "
                      f"[{ch['ci95_low']:+.3f}, {ch['ci95_high']:+.3f}].")  # fmt: skip
     return lines
@@ -348,10 +377,12 @@ def write_report_md(report: dict[str, Any], out: Path) -> Path:
     lines = [f"# VAMPO demo — {report['benchmark']}", "", f"Base policy: {report['base']}.", ""]
     if report.get("protocol"):
         lines += [f"Protocol: {report['protocol']}.", ""]
+    control = (f", and the retrain control `{CONTROL}` (the base AGM retrained the same way on the base VPM's "
+               "features)") if any(r["name"] == CONTROL for r in rows) else ""  # fmt: skip
     lines += [
-             "Three variants of the same video action model, evaluated on the same "
-             f"{'chains' if chains else 'episodes'} with the same noise (the paper's Table 1 rows). Latent metrics: "
-             "held-out windows, ODE predictions from the same x_T, future frames only.", ""]  # fmt: skip
+             "Three variants of the same video action model (the paper's Table 1 rows)" + control + ", evaluated on "
+             f"the same {'chains' if chains else 'episodes'} with the same noise. Latent metrics: held-out windows, "
+             "ODE predictions from the same x_T, future frames only.", ""]  # fmt: skip
     lines += _table(report)
     c, d = report["copy_first_frame"], report["latent_l1_change"]
     lines += [
@@ -363,6 +394,11 @@ def write_report_md(report: dict[str, Any], out: Path) -> Path:
     what = "Avg Len" if chains else "success per episode"
     for name, ch in report["avg_len_change" if chains else "success_change"].items():
         lines.append(f"- `{name}` − `base` {what}: {ch['mean_diff']:+.3f}, 95 % paired interval "
+                     f"[{ch['ci95_low']:+.3f}, {ch['ci95_high']:+.3f}].")  # fmt: skip
+    if "change_over_control" in report:
+        ch = report["change_over_control"]
+        lines.append(f"- `post_vpm_post_agm` − `{CONTROL}` {what} (what post-training adds beyond the retrain "
+                     f"itself): {ch['mean_diff']:+.3f}, 95 % paired interval "
                      f"[{ch['ci95_low']:+.3f}, {ch['ci95_high']:+.3f}].")  # fmt: skip
     lines += _long_chains(report)
     lines += _diagnosis(report)

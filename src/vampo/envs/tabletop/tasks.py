@@ -46,7 +46,7 @@ TASK_INDEX = {t: i for i, t in enumerate(TASKS)}
 CATEGORY_OF = {t: c for c, ts in TASK_CATEGORIES.items() for t in ts}
 # Task suites a chain draws from (`env.suite`). "all": CALVIN's tasks. "fixtures": the articulated ones (drawer,
 # sliding lid, button/LED, switch/bulb), whose parts are large enough at 64 px for a CPU-scale policy to see and
-# which an MLP on the true state clones (docs/design.md §13, the demo suite).
+# which an MLP on the true state clones (docs/design.md §12, the demo suite).
 SUITES: dict[str, tuple[str, ...]] = {
     "all": TASKS,
     "fixtures": tuple(t for c in ("drawer", "slider", "led", "lightbulb") for t in TASK_CATEGORIES[c]),

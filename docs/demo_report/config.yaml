@@ -1,0 +1,394 @@
+env: tabletop
+base: shipped:suite
+init_vpm: shipped
+data: null
+train_data:
+  name: tabletop
+  scenes:
+  - A
+  - B
+  - C
+  - D
+  split: training
+  episodes: 48
+  chain_len: 5
+  suite: fixtures
+  seed: 11
+  image_size: 64
+  gripper_size: 32
+  max_steps: 360
+  batch: 16
+  noise: 0.1
+  expert_speed:
+  - 0.65
+  - 1.0
+  paraphrases: train
+  compress: true
+val_data:
+  name: tabletop
+  scenes:
+  - A
+  - B
+  - C
+  - D
+  split: training
+  episodes: 8
+  chain_len: 5
+  suite: fixtures
+  seed: 12
+  image_size: 64
+  gripper_size: 32
+  max_steps: 360
+  batch: 16
+  noise: 0.1
+  expert_speed:
+  - 0.65
+  - 1.0
+  paraphrases: train
+  compress: true
+encode:
+  data: ''
+  vae: ''
+  image_size: 0
+  num_frames: 8
+  frame_stride: 4
+  action_chunk: 10
+  annotated_only: true
+  pad_end: true
+  gripper: true
+  shard_size: 256
+  batch_size: 32
+  every: 16
+  limit: 0
+  device: auto
+val_every: 8
+val_limit: 0
+base_vpm:
+  latents: ''
+  heldout_latents: null
+  heldout: 16
+  clip_path: null
+  loop:
+    steps: 200
+    batch_size: 8
+    grad_accum: 1
+    optimizer: adamw
+    lr: 0.0001
+    weight_decay: 0.0
+    adam_betas:
+    - 0.9
+    - 0.999
+    adam_eps: 1.0e-08
+    warmup_steps: 0
+    lr_schedule: constant
+    grad_clip: 1.0
+    ema_decay: 0.0
+    mixed_precision: 'no'
+    gradient_checkpointing: false
+    device: auto
+    threads: 0
+    seed: 0
+    log_every: 10
+    eval_every: 0
+    eval_at_start: false
+    checkpoint_every: 100
+    keep_checkpoints: 1
+    tensorboard: true
+    wandb: 'off'
+    progress: true
+    dist_timeout_s: 3600.0
+  init: tiny
+  vae: null
+  text_dropout: 0.05
+  eval_steps: 0
+  p_mean: null
+  p_std: null
+base_agm:
+  latents: ''
+  heldout_latents: null
+  heldout: 16
+  clip_path: null
+  loop:
+    steps: 200
+    batch_size: 16
+    grad_accum: 1
+    optimizer: adamw
+    lr: 0.0001
+    weight_decay: 0.0
+    adam_betas:
+    - 0.9
+    - 0.999
+    adam_eps: 1.0e-08
+    warmup_steps: 0
+    lr_schedule: constant
+    grad_clip: 1.0
+    ema_decay: 0.0
+    mixed_precision: 'no'
+    gradient_checkpointing: false
+    device: auto
+    threads: 0
+    seed: 0
+    log_every: 10
+    eval_every: 0
+    eval_at_start: false
+    checkpoint_every: 100
+    keep_checkpoints: 1
+    tensorboard: true
+    wandb: 'off'
+    progress: true
+    dist_timeout_s: 3600.0
+  vpm: ''
+  policy: null
+  save_vpm: true
+  feature_cache: true
+  feature_dtype: fp32
+  feature_file: null
+  max_windows: 0
+  window_stride: 1
+  binarize_gripper: null
+  proprio: null
+  sigma_p_mean: null
+  sigma_p_std: null
+  goal_encoder: null
+  init: null
+  goal_noise: 0.0
+  closed_loop: false
+  env:
+    name: tabletop
+    num_chains: 100
+    chain_len: 5
+    scenes:
+    - D
+    suite: all
+    seed: 0
+    max_steps: 360
+    batch: 100
+    workers: 1
+    image_size: 64
+    gripper_size: 32
+    paraphrases: eval
+post_train:
+  grpo:
+    algo: grpo
+    group_size: 8
+    num_steps: 10
+    sigma_min: 0.002
+    sigma_max: 700.0
+    rho: 7.0
+    stochastic_steps: 1
+    eta: 1.0
+    share_first_step: true
+    clip_range: 0.2
+    adv_clip: null
+    adv_eps: 1.0e-08
+    reward: latent
+    l1_weight: 1.0
+    cos_weight: 1.0
+    ppo_epochs: 1
+    num_minibatches: 1
+    kl_coef: 0.0
+    tail_chunk: 0
+    ddpo_buffer_size: 32
+    ddpo_min_count: 4
+  loop:
+    steps: 30
+    batch_size: 2
+    grad_accum: 1
+    optimizer: adamw
+    lr: 0.0001
+    weight_decay: 0.0
+    adam_betas:
+    - 0.9
+    - 0.999
+    adam_eps: 1.0e-15
+    warmup_steps: 0
+    lr_schedule: constant
+    grad_clip: 1.0
+    ema_decay: 0.0
+    mixed_precision: 'no'
+    gradient_checkpointing: false
+    device: auto
+    threads: 2
+    seed: 0
+    log_every: 1
+    eval_every: 10
+    eval_at_start: true
+    checkpoint_every: 10
+    keep_checkpoints: 1
+    tensorboard: true
+    wandb: 'off'
+    progress: true
+    dist_timeout_s: 3600.0
+  policy: shipped
+  latents: null
+  heldout_latents: null
+  eval_size: 32
+  eval_seed: 1234
+  clip_path: null
+  lora:
+    rank: 0
+    alpha: 0.0
+    targets:
+    - to_q
+    - to_k
+    - to_v
+    - to_out.0
+  toy:
+    frames: 4
+    channels: 2
+    size: 8
+    text_dim: 16
+    hidden: 16
+    num_tasks: 4
+    dataset_size: 64
+    pretrain:
+      steps: 200
+      batch_size: 16
+      grad_accum: 1
+      optimizer: adamw
+      lr: 0.002
+      weight_decay: 0.0
+      adam_betas:
+      - 0.9
+      - 0.999
+      adam_eps: 1.0e-08
+      warmup_steps: 0
+      lr_schedule: constant
+      grad_clip: 0.0
+      ema_decay: 0.0
+      mixed_precision: 'no'
+      gradient_checkpointing: false
+      device: auto
+      threads: 0
+      seed: 0
+      log_every: 10
+      eval_every: 0
+      eval_at_start: false
+      checkpoint_every: 100
+      keep_checkpoints: 1
+      tensorboard: false
+      wandb: 'off'
+      progress: false
+      dist_timeout_s: 3600.0
+train_agm:
+  latents: ''
+  heldout_latents: null
+  heldout: 32
+  clip_path: null
+  loop:
+    steps: 200
+    batch_size: 64
+    grad_accum: 1
+    optimizer: adamw
+    lr: 2.0e-05
+    weight_decay: 0.0
+    adam_betas:
+    - 0.9
+    - 0.999
+    adam_eps: 1.0e-08
+    warmup_steps: 20
+    lr_schedule: cosine
+    grad_clip: 1.0
+    ema_decay: 0.0
+    mixed_precision: 'no'
+    gradient_checkpointing: false
+    device: auto
+    threads: 2
+    seed: 0
+    log_every: 25
+    eval_every: 0
+    eval_at_start: false
+    checkpoint_every: 100
+    keep_checkpoints: 1
+    tensorboard: true
+    wandb: 'off'
+    progress: true
+    dist_timeout_s: 3600.0
+  vpm: ''
+  policy: null
+  save_vpm: true
+  feature_cache: true
+  feature_dtype: fp32
+  feature_file: null
+  max_windows: 0
+  window_stride: 1
+  binarize_gripper: null
+  proprio: null
+  sigma_p_mean: null
+  sigma_p_std: null
+  goal_encoder: null
+  init: null
+  goal_noise: 0.025
+  closed_loop: false
+  env:
+    name: tabletop
+    num_chains: 100
+    chain_len: 5
+    scenes:
+    - D
+    suite: all
+    seed: 0
+    max_steps: 360
+    batch: 100
+    workers: 1
+    image_size: 64
+    gripper_size: 32
+    paraphrases: eval
+control: true
+evaluate:
+  policy: shipped
+  vpm: null
+  env:
+    name: tabletop
+    num_chains: 200
+    chain_len: 5
+    scenes:
+    - A
+    - B
+    - C
+    - D
+    suite: fixtures
+    seed: 0
+    max_steps: 360
+    batch: 100
+    workers: 0
+    image_size: 64
+    gripper_size: 32
+    paraphrases: eval
+  record: 2
+  policy_seed: 0
+  execute: 0
+  shuffle_features: false
+  feature_dtype: fp32
+  device: auto
+long_chains: 0
+er:
+  policies:
+    base: shipped
+  vpm: {}
+  states: 12
+  latents: null
+  env:
+    name: tabletop
+    num_chains: 100
+    chain_len: 5
+    scenes:
+    - D
+    suite: all
+    seed: 0
+    max_steps: 360
+    batch: 100
+    workers: 1
+    image_size: 64
+    gripper_size: 32
+    paraphrases: eval
+  projection_dim: 32
+  policy_seed: 0
+  threads: 2
+  device: auto
+er_states: env
+heldout: 32
+latent_steps: 10
+seed: 0
+videos: 3
+threads: 2
