@@ -24,6 +24,6 @@ train_agm: {preset: retrain, goal_noise: 0.025}  # the suite head was trained wi
 evaluate: {preset: full, env: {suite: fixtures, scenes: [A, B, C, D], num_chains: 200, batch: 100, workers: 0},
            record: 2}
 er: {preset: full, states: 12, projection_dim: 32, threads: 2}
-# control=true adds the row post_agm (the same retrain on the base VPM's features; ~8 min more on 2 cores): the
+# control=true adds the row post_agm (the same retrain on the base VPM's features; ~9 min more on 2 cores): the
 # retrain moves the head by itself, and post_vpm_post_agm − post_agm is what post-training adds beyond it.
 control: false

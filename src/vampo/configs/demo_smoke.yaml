@@ -21,6 +21,6 @@ train_agm:
   max_windows: 8
   loop: {steps: 2, batch_size: 4, lr: 1.0e-4, log_every: 1, checkpoint_every: 2, threads: 1, tensorboard: false}
 evaluate: {preset: smoke, env: {num_chains: 2, chain_len: 2, batch: 2, max_steps: 20}, record: 1}
-control: true  # the retrain control row post_agm (off in the full preset: ~8 more minutes there)
+control: true  # the retrain control row post_agm (off in the full preset: ~9 more minutes there)
 long_chains: 3  # the rows on chains of 3 too (the full preset's L-CALVIN evaluation, at toy size)
 er: {preset: smoke, states: 2, projection_dim: 8, threads: 1}
