@@ -18,10 +18,20 @@ import torch
 T = TypeVar("T")
 
 _JOB: Callable[[int], Any] | None = None  # the running map's function, inherited by the forked workers
+_SLOT = 0  # this process's worker number (0 in the parent)
 
 
-def _init_worker(threads: int) -> None:
+def _init_worker(threads: int, counter: Any) -> None:
+    global _SLOT
     torch.set_num_threads(threads)
+    with counter.get_lock():
+        _SLOT, counter.value = counter.value, counter.value + 1
+
+
+def worker_slot() -> int:
+    """0, 1, … for the workers of a running `map_batches` (0 in the parent): e.g. a progress bar's line, which no
+    two batches running at the same time share."""
+    return _SLOT
 
 
 def _run(i: int) -> Any:
@@ -58,7 +68,7 @@ def map_batches(fn: Callable[[int], T], n: int, workers: int, key: str = "env.wo
     _JOB = fn
     try:
         ctx = multiprocessing.get_context("fork")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(threads,)) as pool:
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(threads, ctx.Value("i", 0))) as pool:
             return pool.map(_run, range(n), chunksize=1)
     finally:
         _JOB = None

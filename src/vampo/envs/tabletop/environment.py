@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from vampo.envs.chains import ChainTally, run_chains
-from vampo.envs.parallel import map_batches, resolve_workers
+from vampo.envs.parallel import map_batches, worker_slot
 from vampo.envs.protocol import EvalOutcome, EvalSettings, PolicyFactory, RandomController
 from vampo.envs.tabletop.experts import ExpertController
 from vampo.envs.tabletop.generate import TabletopGenerate, generate_split
@@ -96,10 +96,9 @@ class Tabletop:
             env = TabletopVecEnv.for_sequences(part, settings.image_size, settings.gripper_size)
             videos = min(len(part), max(0, record - start))  # the first `record` chains, whichever batch holds them
             return run_chains(ctrl, part, env, settings.max_steps, record=videos, progress=progress,
-                              position=b % workers)  # fmt: skip
+                              position=worker_slot())  # fmt: skip
 
-        workers = resolve_workers(settings.workers, len(starts))
-        for res in map_batches(run_batch, len(starts), workers):
+        for res in map_batches(run_batch, len(starts), settings.workers):
             tally.add(res)
         return tally.outcome(settings.chain_len)
 
