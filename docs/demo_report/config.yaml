@@ -152,6 +152,7 @@ base_agm:
   goal_encoder: null
   init: null
   goal_noise: 0.0
+  goal_twin_mix: 0.0
   closed_loop: false
   env:
     name: tabletop
@@ -319,6 +320,7 @@ train_agm:
   goal_encoder: null
   init: null
   goal_noise: 0.025
+  goal_twin_mix: 1.0
   closed_loop: false
   env:
     name: tabletop

@@ -346,3 +346,73 @@ def test_without_a_vpm_copy_the_policy_folder_names_the_vpm_it_was_trained_on(tm
     assert json.loads((folder / "vampo_policy.json").read_text())["vpm"] == "../../../vpm"  # relative: the tree moves
     assert vpm_dir(folder) == (tmp_path / "vpm").resolve()
     VideoActionPolicy.from_pretrained(folder)  # loads its VPM through the reference
+
+
+def test_twin_mixed_goal_moves_twins_along_their_segment_only():
+    from vampo.pipeline.train_agm import twin_mixed_goal
+
+    g = torch.Generator().manual_seed(0)
+    goal = torch.randn(200, 8)
+    table = {"close_drawer": torch.randn(3, 8), "turn_off_led": torch.randn(2, 8)}
+    tasks = ["open_drawer"] * 100 + ["push_left"] * 50 + ["turn_on_led"] * 50  # turn_on_led's twin has a bank
+    out = twin_mixed_goal(goal, tasks, table, 1.0, g)
+    assert torch.equal(out[100:150], goal[100:150])  # no twin: the goal stays
+    for i, twin in ((0, "close_drawer"), (150, "turn_off_led")):
+        for j in range(i, i + 50):
+            d = out[j] - goal[j]  # = λ (bank row − goal), λ in [0, 1], for one of the twin's rows
+            lams = [(d @ (r - goal[j])) / (r - goal[j]).norm() ** 2 for r in table[twin]]
+            assert any(0 <= lam <= 1 and torch.allclose(d, lam * (r - goal[j]), atol=1e-5)
+                       for lam, r in zip(lams, table[twin], strict=True))  # fmt: skip
+    again = twin_mixed_goal(goal, tasks, table, 1.0, torch.Generator().manual_seed(0))
+    assert torch.equal(out, again)  # the step's generator decides
+    half = twin_mixed_goal(goal, tasks, table, 0.5, torch.Generator().manual_seed(1))
+    moved = (half[:100] != goal[:100]).any(dim=1).float().mean().item()
+    assert 0.3 < moved < 0.7  # about p of the twins' goals move
+    assert twin_mixed_goal(goal, tasks, table, 0.0, g) is goal
+
+
+class _Twins(torch.utils.data.Dataset):
+    """Synthetic windows with push_left/right renamed to a fixture's exclusive pair (open/close drawer)."""
+
+    def __init__(self, n):
+        from vampo.models.synthetic import SyntheticWindows
+
+        self.base = SyntheticWindows(n=n, num_frames=2, size=64)
+
+    def __len__(self):
+        return len(self.base)
+
+    def __getitem__(self, i):
+        item = dict(self.base[i])
+        item["task"] = {"push_left": "open_drawer", "push_right": "close_drawer"}.get(item["task"], item["task"])
+        return item
+
+
+def test_goal_twin_mix_trains_on_mixed_goals_and_needs_twins(tmp_path):
+    from vampo.data.latents import LatentDataset, encode_windows
+    from vampo.models.vae import encode_video, frames_to_tensor
+    from vampo.pipeline.train_agm import twin_goal_table, window_strings
+
+    vpm = vpm_and_cache(tmp_path, 8)
+    with torch.no_grad():
+        encode_windows(_Twins(16), lambda f: encode_video(vpm.vae, frames_to_tensor(f, 64)), tmp_path / "tw",
+                       shard_size=8)  # fmt: skip
+    ds = LatentDataset(tmp_path / "tw")
+    tasks = window_strings(ds, "task", list(range(16)))
+    assert tasks == [ds[j]["task"] for j in range(16)] and "open_drawer" in tasks and "close_drawer" in tasks
+    policy = VideoActionPolicy(vpm, TINY_POLICY, vpm.text_encoder_or(None))
+    table = twin_goal_table(policy, ds, list(range(16)), tasks, torch.device("cpu"))
+    assert set(table) == set(tasks) and all(v.shape == (1, 384) for v in table.values())  # one sentence per task
+    assert torch.allclose(table["open_drawer"][0], ds[tasks.index("open_drawer")]["lang_emb"])
+
+    loop = LoopConfig(steps=2, batch_size=4, log_every=1, device="cpu", tensorboard=False, threads=1, lr=1e-2)
+    base = TrainAGMConfig(vpm=str(tmp_path / "vpm"), latents=str(tmp_path / "tw"), heldout=0, loop=loop)
+    weights = {}
+    for name, p in (("a", 0.0), ("b", 1.0)):
+        train_agm(replace(base, goal_twin_mix=p), tmp_path / name)
+        weights[name] = load_file(str(latest_checkpoint(tmp_path / name) / "model.safetensors"))
+    assert any(not torch.equal(weights["a"][k], weights["b"][k]) for k in weights["a"])
+    with pytest.raises(ValueError, match="'goal_twin_mix' is a probability in \\[0, 1\\], got 1.5"):
+        train_agm(replace(base, goal_twin_mix=1.5), tmp_path / "c2")
+    with pytest.raises(ValueError, match="no task of .* has its exclusive twin among the training windows"):
+        train_agm(replace(base, latents=str(tmp_path / "c"), goal_twin_mix=0.5), tmp_path / "c3")

@@ -19,7 +19,8 @@ heldout: 32
 latent_steps: 10  # the GRPO schedule (first σ 700 = the feature-extraction σ)
 videos: 3
 post_train: {preset: full, loop: {steps: 30, checkpoint_every: 10}}
-train_agm: {preset: retrain, goal_noise: 0.025}  # the suite head was trained with goal noise 0.025
+# the suite head's goal recipe: goal noise 0.025, goals mixed with their exclusive twin's (docs/design.md §4)
+train_agm: {preset: retrain, goal_noise: 0.025, goal_twin_mix: 1.0}
 # Two batches of 100 chains side by side in forked workers (workers 0: one per torch thread on CPU, 1 on a GPU).
 evaluate: {preset: full, env: {suite: fixtures, scenes: [A, B, C, D], num_chains: 200, batch: 100, workers: 0},
            record: 2}

@@ -136,6 +136,15 @@ class LatentDataset(Dataset):
         f, strings = self._shard(0)
         return list(f.keys()) + list(strings)
 
+    def strings(self, key: str) -> list[str]:
+        """String key `key` (`task`, `lang`) of every window, from the shards' metadata (no tensor is read)."""
+        if key not in STRING_KEYS:
+            raise ValueError(f"{self.path}: {key!r} is not a string key of a latent cache ({list(STRING_KEYS)})")
+        out: list[str] = []
+        for i in range(-(-self.n // self.shard_size)):
+            out.extend(self._shard(i)[1].get(key, [""] * _shard_windows(self.n, self.shard_size, i)))
+        return out
+
     def __getitem__(self, idx: int) -> dict[str, Any]:
         if not -self.n <= idx < self.n:
             raise IndexError(f"window {idx} out of range for a latent cache of {self.n}")

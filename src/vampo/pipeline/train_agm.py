@@ -94,6 +94,14 @@ class TrainAGMConfig(CacheStageConfig):
     # 384 dims) trains it on a neighbourhood that size; measured: +0.05 first subtasks over its control on 100
     # chains, inside their noise, and the bulb still fails (docs/results.md). Not in a preset.
     goal_noise: float = 0.0
+    # Probability that a training sample's goal is moved to a random point of the segment between it and a training
+    # goal of its exclusive twin — the task the scene rules out while this one is due (open/close drawer, slider
+    # left/right, LED on/off, bulb on/off; `vampo.envs.tabletop.tasks.EXCLUSIVE_TWINS`), fresh every step. The
+    # goal then names the fixture and the scene has to say which way: the suite's unseen sentences sit as near the
+    # twin's training sentences as their own ("make the light bulb go dark": 0.696 vs 0.687), where a head that
+    # reads the direction from the sentence turns the bulb the wrong way (docs/results.md). 1.0: the goal tells
+    # nothing of the direction. Windows of tasks without a twin keep their goal. 0: off.
+    goal_twin_mix: float = 0.0
     # Run the policy closed loop at every `loop.eval_every` and at the end, in `env` with `feature_dtype` features,
     # and log its headline (closed_loop_first and closed_loop_avg_len for chains, closed_loop_mean_success for
     # per-task episodes). Held-out action MSE does not rank heads for the closed loop (docs/results.md): this is
@@ -261,6 +269,51 @@ def noisy_goal(goal: Tensor, std: float, g: torch.Generator) -> Tensor:
     return goal + std * torch.randn(goal.shape, generator=g, device=g.device).to(goal.device, goal.dtype)
 
 
+def window_strings(dataset: Dataset, key: str, indices: list[int]) -> list[str]:
+    """String `key` (`task`, `lang`) of windows `indices`: from a latent cache's metadata, else item by item."""
+    if hasattr(dataset, "strings"):
+        every = dataset.strings(key)
+        return [every[j] for j in indices]
+    return [str(dataset[j].get(key, "")) for j in indices]
+
+
+def twin_goal_table(policy: VideoActionPolicy, dataset: Dataset, windows: list[int], tasks: list[str],
+                    device: torch.device) -> dict[str, Tensor]:  # fmt: skip
+    """Per task of `tasks` (those of `windows`), the goals of its distinct training instructions (n_lang, D_goal):
+    the points `goal_twin_mix` moves a twin's goal towards."""
+    from vampo.data.latents import collate_latents
+
+    langs = window_strings(dataset, "lang", windows)
+    first: dict[tuple[str, str], int] = {}
+    for w, t, lang in zip(windows, tasks, langs, strict=True):
+        first.setdefault((t, lang), w)
+    table: dict[str, list[Tensor]] = {}
+    with torch.no_grad():
+        for (t, _), w in sorted(first.items()):
+            goal = policy.text_of(collate_latents([dataset[w]]))[1][0]
+            table.setdefault(t, []).append(goal.float().to(device))
+    return {t: torch.stack(v) for t, v in table.items()}
+
+
+def twin_mixed_goal(goal: Tensor, tasks: list[str], table: dict[str, Tensor], p: float,
+                    g: torch.Generator) -> Tensor:  # fmt: skip
+    """With probability p per sample: goal + λ(goal' − goal), λ ~ U(0, 1), goal' a random row of table[twin of the
+    sample's task] (docs/design.md §4); the draws come from `g`, the step's generator (a resumed run repeats them)."""
+    from vampo.envs.tabletop.tasks import EXCLUSIVE_TWINS
+
+    if p == 0:
+        return goal
+    u, lam, pick = torch.rand((3, goal.shape[0]), generator=g, device=g.device).cpu()
+    out = goal.clone()
+    for i, task in enumerate(tasks):
+        bank = table.get(EXCLUSIVE_TWINS.get(task, ""))
+        if bank is None or u[i] >= p:
+            continue
+        other = bank[min(int(pick[i] * len(bank)), len(bank) - 1)].to(goal.device, goal.dtype)
+        out[i] = goal[i] + lam[i].item() * (other - goal[i])
+    return out
+
+
 def closed_loop_metrics(policy: VideoActionPolicy, settings: EvalSettings, env: Environment, seed: int,
                         feature_dtype: str = "fp32", encoder=None) -> dict[str, float]:  # fmt: skip
     """The closed-loop headline of `policy` in `env` (chains: first-subtask success and Avg Len; episodes: mean
@@ -367,6 +420,8 @@ def train_agm(
                          "feature_cache=true")  # fmt: skip
     if not cfg.goal_noise >= 0:
         raise ValueError(f"train-agm config key 'goal_noise' must be >= 0, got {cfg.goal_noise}")
+    if not 0 <= cfg.goal_twin_mix <= 1:
+        raise ValueError(f"train-agm config key 'goal_twin_mix' is a probability in [0, 1], got {cfg.goal_twin_mix}")
     if cfg.feature_dtype not in FEATURE_DTYPES:
         raise ValueError(f"train-agm config key 'feature_dtype' must be one of {list(FEATURE_DTYPES)}, "
                          f"got {cfg.feature_dtype!r}")  # fmt: skip
@@ -401,7 +456,22 @@ def train_agm(
             # all training windows (not this rank's share), so the statistics do not depend on the world size
             own = cache is not None and len(windows) == len(train_idx)
             policy.agm.set_proprio_stats(cache.proprio if own else proprio_of(dataset, train_idx))
+        tasks, twins = [], {}
+        if cfg.goal_twin_mix > 0:
+            from vampo.envs.tabletop.tasks import EXCLUSIVE_TWINS
+
+            tasks = window_strings(dataset, "task", windows)
+            twins = twin_goal_table(policy, dataset, windows, tasks, device)
+            if not any(EXCLUSIVE_TWINS.get(t) in twins for t in twins):
+                raise ValueError(f"train-agm config key 'goal_twin_mix' ({cfg.goal_twin_mix}): no task of "
+                                 f"{cfg.latents} has its exclusive twin among the training windows (tasks "
+                                 f"{sorted(twins)}; twins: {sorted(EXCLUSIVE_TWINS)})")  # fmt: skip
         trainer = Trainer(cfg.loop, heads, policy.trainable_parameters(), run=sr.run, info=sr.info, desc="train-agm")
+
+        def mixed(goal: Tensor, rows: list[int], g: torch.Generator) -> Tensor:
+            if cfg.goal_twin_mix > 0:
+                goal = twin_mixed_goal(goal, [tasks[r] for r in rows], twins, cfg.goal_twin_mix, g)
+            return noisy_goal(goal, cfg.goal_noise, g)
 
         def loss_fn(i: int, g: torch.Generator):
             rows = sample_indices(len(windows), cfg.loop.batch_size, g)
@@ -409,11 +479,11 @@ def train_agm(
                 j = torch.tensor(rows)
                 feats = cache.tokens[j].to(device).float()  # (b, F, T, C)
                 goal, actions = cache.goal[j].to(device), cache.actions[j].to(device)
-                goal = noisy_goal(goal, cfg.goal_noise, g)
+                goal = mixed(goal, rows, g)
                 proprio = None if cache.proprio is None else cache.proprio[j]
                 return policy.agm.loss(actions, policy.agm_cond(feats, goal, proprio), g), {}, actions.shape[0]
             first, tokens, goal, actions, proprio = _inputs(policy, [dataset[windows[r]] for r in rows], device)
-            goal = noisy_goal(goal, cfg.goal_noise, g)
+            goal = mixed(goal, rows, g)
             return policy.loss(first, tokens, goal, actions, g, proprio=proprio), {}, actions.shape[0]
 
         autocast = FEATURE_DTYPES[cfg.feature_dtype]

@@ -53,6 +53,14 @@ SUITES: dict[str, tuple[str, ...]] = {
 }
 
 
+# Tasks of a fixture that the scene makes exclusive — while one is due the other is already done (the drawer is
+# open or closed, the bulb lit or dark) — under CALVIN's names, which the CALVIN environment shares: what
+# `train-agm goal_twin_mix` mixes the goal of a task with.
+EXCLUSIVE_TWINS: dict[str, str] = {
+    t: u for c in ("drawer", "slider", "led", "lightbulb") for t, u in [TASK_CATEGORIES[c], TASK_CATEGORIES[c][::-1]]
+}
+
+
 def suite_tasks(suite: str) -> tuple[str, ...]:
     """The tasks of a named suite (`SUITES`)."""
     if suite not in SUITES:

@@ -1,0 +1,64 @@
+latents: /work/runs/fx1_cache
+heldout_latents: /work/runs/fx_cache_val
+heldout: 32
+clip_path: null
+loop:
+  steps: 2000
+  batch_size: 256
+  grad_accum: 1
+  optimizer: adamw
+  lr: 0.0003
+  weight_decay: 0.01
+  adam_betas:
+  - 0.9
+  - 0.999
+  adam_eps: 1.0e-08
+  warmup_steps: 50
+  lr_schedule: cosine
+  grad_clip: 1.0
+  ema_decay: 0.0
+  mixed_precision: 'no'
+  gradient_checkpointing: false
+  device: auto
+  threads: 2
+  seed: 0
+  log_every: 50
+  eval_every: 1000
+  eval_at_start: false
+  checkpoint_every: 500
+  keep_checkpoints: 1
+  tensorboard: true
+  wandb: 'off'
+  progress: true
+  dist_timeout_s: 3600.0
+vpm: src/vampo/assets/tiny_policy/vpm
+policy: null
+save_vpm: true
+feature_cache: true
+feature_dtype: fp32
+feature_file: /work/runs/fx1_feats.safetensors
+max_windows: 0
+window_stride: 2
+binarize_gripper: null
+proprio: null
+sigma_p_mean: 0.0
+sigma_p_std: 2.0
+goal_encoder: null
+init: shipped:suite
+goal_noise: 0.025
+goal_twin_mix: 1.0
+closed_loop: false
+env:
+  name: tabletop
+  num_chains: 100
+  chain_len: 5
+  scenes:
+  - D
+  suite: all
+  seed: 0
+  max_steps: 360
+  batch: 100
+  workers: 1
+  image_size: 64
+  gripper_size: 32
+  paraphrases: eval
