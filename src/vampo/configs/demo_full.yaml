@@ -1,7 +1,7 @@
 # vampo demo --preset full --out DIR: the README's main job, on the demo suite (the drawer / slider / LED / bulb tasks,
 # scenes A–D, trained and evaluated on the same scenes as CALVIN's D→D). From the shipped suite policy (the tiny VPM +
 # the suite head): 48 new expert chains of the suite (seed 11) + 8 held-out ones, GRPO on the VPM, the AGM retrained
-# on the post-trained features (from the base heads, with the head's goal noise), and the three rows evaluated on
+# on the post-trained features (from the base heads, with the head's goal recipe), and the three rows evaluated on
 # the same 200 chains with the same policy noise (docs/results.md, "The demo suite", for its time on 2 CPU cores).
 # `--preset benchmark` is the same on the whole benchmark's ABC→D.
 # Stage blocks start from the stage presets (`preset:`) and change only what the demo needs.
@@ -25,6 +25,6 @@ train_agm: {preset: retrain, goal_noise: 0.025, goal_twin_mix: 1.0}
 evaluate: {preset: full, env: {suite: fixtures, scenes: [A, B, C, D], num_chains: 200, batch: 100, workers: 0},
            record: 2}
 er: {preset: full, states: 12, projection_dim: 32, threads: 2}
-# control=true adds the row post_agm (the same retrain on the base VPM's features; ~9 min more on 2 cores): the
+# control=true adds the row post_agm (the same retrain on the base VPM's features; ~11 min more on 2 cores): the
 # retrain moves the head by itself, and post_vpm_post_agm − post_agm is what post-training adds beyond it.
 control: false
