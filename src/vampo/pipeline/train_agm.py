@@ -439,6 +439,15 @@ def train_agm(
     with stage_run(out, STAGE, cfg, cfg.loop, resume) as sr:
         device = sr.device
         windows = sr.shard(train_idx)  # this rank's windows: its feature cache holds only these
+        tasks: list[str] = []
+        if cfg.goal_twin_mix > 0:  # from the cache's metadata, so a cache without twins fails before the features
+            from vampo.envs.tabletop.tasks import EXCLUSIVE_TWINS
+
+            tasks = window_strings(dataset, "task", windows)
+            if not set(tasks) & {EXCLUSIVE_TWINS.get(t) for t in tasks}:
+                raise ValueError(f"train-agm config key 'goal_twin_mix' ({cfg.goal_twin_mix}): no task of "
+                                 f"{cfg.latents} has its exclusive twin among the training windows (tasks "
+                                 f"{sorted(set(tasks))}; twins: {sorted(EXCLUSIVE_TWINS)})")  # fmt: skip
         vpm = VideoPredictionModel.from_pretrained(cfg.vpm).to(device).requires_grad_(False)
         policy = build_policy(cfg, vpm, device)
         heads = _Heads(policy)
@@ -456,16 +465,7 @@ def train_agm(
             # all training windows (not this rank's share), so the statistics do not depend on the world size
             own = cache is not None and len(windows) == len(train_idx)
             policy.agm.set_proprio_stats(cache.proprio if own else proprio_of(dataset, train_idx))
-        tasks, twins = [], {}
-        if cfg.goal_twin_mix > 0:
-            from vampo.envs.tabletop.tasks import EXCLUSIVE_TWINS
-
-            tasks = window_strings(dataset, "task", windows)
-            twins = twin_goal_table(policy, dataset, windows, tasks, device)
-            if not any(EXCLUSIVE_TWINS.get(t) in twins for t in twins):
-                raise ValueError(f"train-agm config key 'goal_twin_mix' ({cfg.goal_twin_mix}): no task of "
-                                 f"{cfg.latents} has its exclusive twin among the training windows (tasks "
-                                 f"{sorted(twins)}; twins: {sorted(EXCLUSIVE_TWINS)})")  # fmt: skip
+        twins = twin_goal_table(policy, dataset, windows, tasks, device) if cfg.goal_twin_mix > 0 else {}
         trainer = Trainer(cfg.loop, heads, policy.trainable_parameters(), run=sr.run, info=sr.info, desc="train-agm")
 
         def mixed(goal: Tensor, rows: list[int], g: torch.Generator) -> Tensor:
