@@ -36,7 +36,8 @@ def main() -> None:
     ap.add_argument("--per-task", type=int, default=2, help="start states per task and scene")
     ap.add_argument("--scenes", default="A,B,C,D")
     ap.add_argument("--seed", type=int, default=7, help="draws the start states")
-    ap.add_argument("--feature-dtype", default="bf16", choices=list(FEATURE_DTYPES))
+    ap.add_argument("--feature-dtype", default="fp32", choices=list(FEATURE_DTYPES),
+                    help="bf16 is 8× slower on CPUs without bf16 units (docs/design.md §12)")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

@@ -98,7 +98,8 @@ def test_paraphrases_train_tells_the_policy_a_training_sentence():
 
     for split in ("eval", "train"):
         settings = TabletopEval(num_chains=2, chain_len=1, max_steps=2, suite="fixtures", paraphrases=split)
-        ENV.evaluate(settings, lambda n, instruction, split=split: Idle(n, instruction, split), seed=0, progress=False)
+        ENV.evaluate(settings, lambda n, instruction, first=0, split=split: Idle(n, instruction, split), seed=0,
+                     progress=False)  # fmt: skip
         tasks = [s[2][0] for s in eval_sequences(2, 1, ["D"], seed=0, suite="fixtures")]
         assert told[split] == [instructions(t, split)[0] for t in tasks]
         assert ENV.start_observations(settings, 2)[1] == told[split]

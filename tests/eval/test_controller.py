@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from vampo.eval.controller import PolicyController, derangement
+from vampo.eval.controller import PolicyController, chain_seed, derangement
 from vampo.models.assets import load_shipped_policy
 
 
@@ -93,3 +93,27 @@ def test_bf16_features_are_close_and_the_heads_stay_fp32():
     assert np.isfinite(ctl.act(obs, {}, np.ones(3, bool))).all()
     with pytest.raises(ValueError, match="feature_dtype"):
         PolicyController(policy, 3, Zeros(), policy.cfg.cameras, str, feature_dtype="fp16")
+
+
+def test_each_chain_draws_its_own_noise_whatever_its_batch():
+    """Env i of a batch starting at chain `first` draws from chain first+i's generator: its chunk is the same alone,
+    beside other envs, or in another batch layout — so policies evaluated on the same chains meet the same noise."""
+    policy = load_shipped_policy().eval()
+    rng = np.random.default_rng(2)
+    obs = {c: rng.integers(0, 255, (3, 64, 64, 3), dtype=np.uint8) for c in policy.cfg.cameras}
+    obs["robot_obs"] = rng.normal(size=(3, 15)).astype(np.float32)
+    tasks = ["open_drawer", "turn_on_led", "move_slider_left"]
+
+    def chunks(n, first, rows, mask_rows):
+        part = {k: v[rows] for k, v in obs.items()}
+        ctl = PolicyController(policy, n, Zeros(), policy.cfg.cameras, str, seed=4, first=first)
+        ctl.begin({}, [tasks[r] for r in rows], np.ones(n, bool))
+        mask = np.zeros(n, bool)
+        mask[mask_rows] = True
+        return ctl.act(part, {}, mask)
+
+    whole = chunks(3, 0, [0, 1, 2], [0, 1, 2])
+    assert np.allclose(chunks(2, 1, [1, 2], [0, 1]), whole[1:], atol=1e-5)  # chains 1, 2 as a batch of their own
+    assert np.allclose(chunks(3, 0, [0, 1, 2], [2])[2], whole[2], atol=1e-5)  # chain 2 asking alone
+    assert not np.allclose(chunks(2, 0, [1, 2], [0, 1]), whole[1:], atol=1e-3)  # other chains' seeds: other noise
+    assert len({chain_seed(0, c) for c in range(1000)} | {chain_seed(1, 0)}) == 1001

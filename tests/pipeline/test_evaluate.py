@@ -67,3 +67,18 @@ def test_batches_in_worker_processes_match_one_process(tmp_path):
         assert (tmp_path / "two" / "videos" / name).read_bytes() == (tmp_path / "one" / "videos" / name).read_bytes()
     with pytest.raises(ValueError, match="env.workers must be >= 0"):
         evaluate(load_config(EvaluateConfig, None, ["policy=expert", "env.workers=-1"]), tmp_path / "x", progress=False)
+
+
+def test_a_chains_result_does_not_depend_on_its_batch(tmp_path):
+    """Per-chain noise: the same chains, steps and videos whether 4 chains run as one batch or as two of 2."""
+    from vampo.train import torch_threads
+
+    args = ["policy=shipped:suite", "env.suite=fixtures", "env.scenes=[A,B]", "env.num_chains=4", "env.max_steps=20",
+            "record=4"]  # fmt: skip
+    with torch_threads(1):
+        runs = {b: evaluate(load_config(EvaluateConfig, "smoke", [*args, f"env.batch={b}"], stage="evaluate"),
+                            tmp_path / str(b), progress=False) for b in (2, 4)}  # fmt: skip
+    assert runs[2]["chains"] == runs[4]["chains"]
+    for i in range(4):
+        name = f"chain_{i:02d}.gif"
+        assert (tmp_path / "2" / "videos" / name).read_bytes() == (tmp_path / "4" / "videos" / name).read_bytes()

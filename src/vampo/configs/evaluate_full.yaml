@@ -5,4 +5,7 @@ env:
   num_chains: 200
   chain_len: 5
   batch: 100
+  # the batches side by side in forked workers, one per torch thread on CPU: 1.3–1.4× faster on 2 cores; each chain
+  # keeps its own noise (the 1-thread floats differ from 2 threads in the last bits, which flip some chains)
+  workers: 0
 record: 4

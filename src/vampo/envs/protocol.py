@@ -130,9 +130,10 @@ class ChunkQueue:
 
 # ------------------------------------------------------------------------------------- plug-ins
 
-# A learned policy as the env sees it: `factory(n, instruction)` → a Controller for n envs that tells the policy
-# `instruction(task)` for each (sub)task (the pipeline builds it; envs never import the models).
-PolicyFactory = Callable[[int, Callable[[str], str]], Controller]
+# A learned policy as the env sees it: `factory(n, instruction, first=0)` → a Controller for n envs that tells the
+# policy `instruction(task)` for each (sub)task (the pipeline builds it; envs never import the models). `first`, the
+# index of the batch's first chain or episode, seeds each env's own noise, so results do not depend on the batching.
+PolicyFactory = Callable[..., Controller]
 
 
 @dataclass

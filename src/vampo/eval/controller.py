@@ -25,6 +25,11 @@ def policy_device(policy: Any) -> torch.device:
 FEATURE_DTYPES = {"fp32": None, "bf16": torch.bfloat16}
 
 
+def chain_seed(seed: int, chain: int) -> int:
+    """The seed of chain `chain`'s own noise generator: one stream per (run seed, chain), independent across chains."""
+    return int(np.random.SeedSequence([seed, chain]).generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
 def derangement(n: int, rng: np.random.Generator) -> np.ndarray:
     """A random permutation of range(n) that moves every index (identity for n = 1: nothing to swap with)."""
     if n < 2:
@@ -47,11 +52,16 @@ class PolicyController:
     (a diagnostic) hands each env another env's first-step features at every call, keeping its instruction and
     proprioception: a policy that acts on what its VPM sees then fails. `feature_dtype` "bf16" runs the VPM's first
     step under bfloat16 autocast.
+
+    Each env draws its noise (the VPM's x_T, the AGM's) from its own generator, seeded by the run's seed and its
+    chain's index `first + i` (`first`: the batch's first chain): a chain's draws do not depend on the batch size,
+    the workers, or what the other chains of its batch do, so two policies evaluated on the same chains meet the
+    same noise chain by chain (docs/design.md §12).
     """
 
     def __init__(self, policy: Any, n: int, encoder: Any, cameras: Sequence[str], instruction: Callable[[str], str],
                  seed: int = 0, execute: int = 0, shuffle_features: bool = False,
-                 feature_dtype: str = "fp32"):  # fmt: skip
+                 feature_dtype: str = "fp32", first: int = 0):  # fmt: skip
         if execute < 0:
             raise ValueError(f"execute must be >= 0 (0: the whole chunk), got {execute}")
         if feature_dtype not in FEATURE_DTYPES:
@@ -69,7 +79,8 @@ class PolicyController:
         self.lang = np.zeros((n, encoder.dim), np.float32) if self.embed else None
         self.texts = [""] * n
         # On the policy's device: its x_T and AGM noise are drawn there (a CPU generator cannot draw CUDA noise).
-        self.generator = torch.Generator(device=policy_device(policy)).manual_seed(seed)
+        device = policy_device(policy)
+        self.generators = [torch.Generator(device=device).manual_seed(chain_seed(seed, first + i)) for i in range(n)]
         self._instruction = instruction
 
     def begin(self, state: Mapping[str, np.ndarray], tasks: Sequence[str | None], mask: np.ndarray) -> None:
@@ -90,7 +101,8 @@ class PolicyController:
         extra = dict(self.extra)
         if self.shuffle is not None:
             extra["feature_order"] = torch.as_tensor(derangement(len(idx), self.shuffle))
-        chunk = self.policy.predict_actions(batch, lang, self.generator, **extra)  # (b, K, 7)
+        gens = [self.generators[i] for i in idx]
+        chunk = self.policy.predict_actions(batch, lang, gens, **extra)  # (b, K, 7)
         chunk = chunk.detach().cpu().numpy() if isinstance(chunk, torch.Tensor) else np.asarray(chunk)
         if self.execute:
             chunk = chunk[:, : self.execute]

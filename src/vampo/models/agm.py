@@ -27,6 +27,7 @@ from vampo.diffusion import (
     sample_log_logistic_sigmas,
     sample_training_sigmas,
 )
+from vampo.diffusion.noise import Generators, randn
 from vampo.models.layers import Block, fourier_embedding
 from vampo.models.presets import AGMConfig, init_weights
 
@@ -170,7 +171,7 @@ class ActionGenerationModel(EDMDenoiser):
         return denoising_loss(self, actions, cond, self.pre, generator, sigma=sigma)
 
     def sample(
-        self, cond: dict[str, Tensor], generator: torch.Generator | None = None, differentiable: bool = False
+        self, cond: dict[str, Tensor], generator: Generators = None, differentiable: bool = False
     ) -> Tensor:
         """(B, K, action_dim) actions by `num_steps` deterministic Euler (DDIM) steps, clipped to [−1, 1] except for
         `arch: vpp` (VPP's sampler returns them unclipped, and CALVIN's robot scales them unclipped).
@@ -180,11 +181,11 @@ class ActionGenerationModel(EDMDenoiser):
         with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
             return self._sample(cond, generator)
 
-    def _sample(self, cond: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
+    def _sample(self, cond: dict[str, Tensor], generator: Generators) -> Tensor:
         b = cond["tokens"].shape[0]
         device = cond["tokens"].device
         sigmas = self.sigmas(device)
-        a = sigmas[0] * torch.randn((b, self.cfg.chunk, self.cfg.action_dim), generator=generator, device=device)
+        a = sigmas[0] * randn((b, self.cfg.chunk, self.cfg.action_dim), generator, device=device)
         ctx = {"context": self.net.encode(cond)}  # the encoder runs once, not once per step
         out = euler_sample(self, a, sigmas, ctx)
         return out if self.cfg.arch == "vpp" else out.clamp(-1, 1)

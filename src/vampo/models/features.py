@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from vampo.diffusion.noise import Generators, repeat_rows
 from vampo.models.vpm import VideoPredictionModel
 
 
@@ -145,7 +146,7 @@ def _autocast(device: torch.device):
 def first_step(
     vpm: VideoPredictionModel,
     cond: dict[str, Tensor],
-    generator: torch.Generator | None = None,
+    generator: Generators = None,
     x: Tensor | None = None,
     num_frames: int | None = None,
     features_only: bool = False,
@@ -167,7 +168,7 @@ def camera_tokens(
     vpm: VideoPredictionModel,
     first_latents: list[Tensor],
     text: Tensor,
-    generator: torch.Generator | None = None,
+    generator: Generators = None,
     num_frames: int | None = None,
     pool: int = 1,
     clips_per_call: int = 0,
@@ -176,13 +177,15 @@ def camera_tokens(
 
     first_latents: one (B, C, h, w) scaled latent per camera (static first); text (B, L, D_text).
     Returns (B, F, n_cams·(h_f/pool)·(w_f/pool), C_feat): each map average-pooled over pool × pool cells.
-    Each camera gets its own x_T draw. `clips_per_call` > 0 runs the UNet on at most that many of the n·B clips at
-    a time, from the x_T drawn for all of them first: the same features (and draws) as one call, for less memory
-    traffic — on CPUs the cost per clip grows with the batch once activations outgrow the caches (docs/design.md).
+    Each camera gets its own x_T draw; with one generator per env, env i's generator draws its cameras' in order.
+    `clips_per_call` > 0 runs the UNet on at most that many of the n·B clips at a time, from the x_T drawn for all
+    of them first: the same features (and draws) as one call, for less memory traffic — on CPUs the cost per clip
+    grows with the batch once activations outgrow the caches (docs/design.md).
     """
     n = len(first_latents)
     b = first_latents[0].shape[0]
     cond = vpm.make_cond(torch.cat(first_latents, dim=0), text.repeat(n, 1, 1))  # camera-major (n·B, …)
+    generator = repeat_rows(generator, n)
     if clips_per_call <= 0 or n * b <= clips_per_call:
         feats = first_step(vpm, cond, generator, num_frames=num_frames, features_only=True).features
     else:

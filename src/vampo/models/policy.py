@@ -22,6 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from vampo.config import config_diff, config_to_dict
+from vampo.diffusion.noise import Generators
 from vampo.models.agm import ActionGenerationModel
 from vampo.models.checkpoint import (
     CONFIG,
@@ -212,7 +213,7 @@ class VideoActionPolicy(nn.Module):
             out.append(encode(self.vpm.vae, x))  # (B, C, h, w)
         return out
 
-    def features(self, first_latents: list[Tensor], text_tokens: Tensor, generator: torch.Generator | None = None,
+    def features(self, first_latents: list[Tensor], text_tokens: Tensor, generator: Generators = None,
                  autocast: torch.dtype | None = None) -> Tensor:  # fmt: skip
         """First-step VPM tokens (B, F, n_cams·h·w / feature_pool², C_feat), float32; the VPM runs without gradients,
         under `autocast` (e.g. torch.bfloat16: faster where the CPU or GPU has bf16 units) when given."""
@@ -254,7 +255,7 @@ class VideoActionPolicy(nn.Module):
 
     @torch.no_grad()
     def predict_actions(
-        self, obs_batch: dict[str, Any], lang_emb_batch: Any, generator: torch.Generator | None = None,
+        self, obs_batch: dict[str, Any], lang_emb_batch: Any, generator: Generators = None,
         feature_order: Tensor | None = None, feature_autocast: torch.dtype | None = None,
     ) -> Tensor:  # fmt: skip
         """Action chunks (B, K, 7) in [−1, 1] for B environments at once (gripper snapped to ±1).
@@ -263,6 +264,7 @@ class VideoActionPolicy(nn.Module):
         `feature_order` (B,), a diagnostic: env i acts on the first-step features of env `feature_order[i]` (its
         own instruction and proprioception kept), which tells whether the policy acts on what its VPM sees.
         `feature_autocast`: the dtype the VPM's first step runs in (`features`); the heads stay float32.
+        `generator`: one for the batch, or one per env (each env's x_T and AGM noise then come from its own).
         """
         proprio = None
         if self.uses_proprio:

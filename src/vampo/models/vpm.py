@@ -22,6 +22,7 @@ from torch import Tensor, nn
 
 from vampo.config import config_diff, config_to_dict
 from vampo.diffusion import EDMDenoiser, HybridSample, Preconditioning, hybrid_sample, karras_sigmas
+from vampo.diffusion.noise import Generators, randn
 from vampo.models.checkpoint import (
     CONFIG,
     DIFFUSERS_WEIGHTS,
@@ -234,11 +235,12 @@ class VideoPredictionModel(EDMDenoiser):
         return (num_frames or self.cfg.cond.num_frames, self.cfg.unet.out_channels, side, side)
 
     def initial_noise(
-        self, batch: int, generator: torch.Generator | None = None, num_frames: int | None = None
+        self, batch: int, generator: Generators = None, num_frames: int | None = None
     ) -> Tensor:
-        """x_T = σ_0·ε, shape (B, F, C, h, w): the sampler's start (the first σ of `sigmas()`)."""
+        """x_T = σ_0·ε, shape (B, F, C, h, w): the sampler's start (the first σ of `sigmas()`); ε from one generator
+        or one per clip."""
         device = next(self.unet.parameters()).device
-        eps = torch.randn((batch, *self.latent_shape(num_frames)), generator=generator, device=device)
+        eps = randn((batch, *self.latent_shape(num_frames)), generator, device=device)
         return self.sigmas(device)[0] * eps
 
     def sample(

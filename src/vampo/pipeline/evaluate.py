@@ -139,7 +139,8 @@ def evaluate(cfg: EvaluateConfig, out: str | Path, policy: Any = None, encoder: 
 
 def policy_factory(policy: Any, encoder: Any, seed: int, execute: int = 0, shuffle_features: bool = False,
                    feature_dtype: str = "fp32") -> Any:  # fmt: skip
-    """`factory(n, instruction)` → a PolicyController of `policy` for n envs (the environments' PolicyFactory)."""
+    """`factory(n, instruction, first)` → a PolicyController of `policy` for n envs running chains first … first+n−1
+    (the environments' PolicyFactory)."""
     from vampo.eval.controller import PolicyController, uses_sentence_embeddings
 
     if encoder is None and uses_sentence_embeddings(policy):
@@ -147,9 +148,9 @@ def policy_factory(policy: Any, encoder: Any, seed: int, execute: int = 0, shuff
 
         encoder = SentenceEncoder()
 
-    def factory(n: int, instruction: Any) -> PolicyController:
+    def factory(n: int, instruction: Any, first: int = 0) -> PolicyController:
         return PolicyController(policy, n, encoder, policy.cfg.cameras, instruction, seed, execute, shuffle_features,
-                                feature_dtype)  # fmt: skip
+                                feature_dtype, first)  # fmt: skip
 
     return factory
 

@@ -381,7 +381,8 @@ def write_report_md(report: dict[str, Any], out: Path) -> Path:
                "features)") if any(r["name"] == CONTROL for r in rows) else ""  # fmt: skip
     lines += [
              "Three variants of the same video action model (the paper's Table 1 rows)" + control + ", evaluated on "
-             f"the same {'chains' if chains else 'episodes'} with the same noise. Latent metrics: held-out windows, "
+             f"the same {'chains' if chains else 'episodes'} with the same policy noise, drawn per "
+             f"{'chain' if chains else 'episode'}. Latent metrics: held-out windows, "
              "ODE predictions from the same x_T, future frames only.", ""]  # fmt: skip
     lines += _table(report)
     c, d = report["copy_first_frame"], report["latent_l1_change"]

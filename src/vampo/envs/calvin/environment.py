@@ -216,7 +216,7 @@ class Calvin:
                 elif policy == "random":
                     ctrl = RandomController(len(part), seed=seed + start)
                 else:
-                    ctrl = policy(len(part), instruction)
+                    ctrl = policy(len(part), instruction, first=start)
                 tally.add(run_chains(ctrl, part, part_env, settings.max_steps, record=tally.videos_wanted,
                                      progress=progress))  # fmt: skip
                 done = tally.completed

@@ -79,13 +79,15 @@ class MetaWorld:
         elif policy == "random":
             ctrl = RandomController(n, seed=seed)
         else:
-            ctrl = policy(n, instruction)  # one sentence per MetaWorld task
+            ctrl = None  # a learned policy's controller is made per batch: its envs' noise is seeded by episode
         episodes: list[dict[str, Any]] = []
         videos: list[tuple[str, np.ndarray]] = []
         bar = tqdm(total=len(jobs), desc="metaworld episodes", unit="ep", disable=not progress)
         try:
             for start in range(0, len(jobs), n):
                 part = jobs[start : start + n]
+                if not scripted:
+                    ctrl = policy(n, instruction, first=start)  # one sentence per MetaWorld task
                 eps = run_episodes(env, ctrl, [t for t, _, _ in part], [s for _, _, s in part], settings.max_steps,
                                    video=max(0, record - len(videos)))  # fmt: skip
                 for (task, e, ep_seed), ep in zip(part, eps, strict=True):

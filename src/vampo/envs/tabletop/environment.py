@@ -40,9 +40,9 @@ class TabletopEval(EvalSettings):
     batch: int = 100
     # Batches evaluated at once, each in a forked worker process with torch threads // workers threads (CPU
     # policies only); 0: one per torch thread on CPU, 1 on a GPU. On 2 cores two 1-thread workers ran 1.5× the
-    # chains per second of one 2-thread process (docs/design.md §12). Every batch's controller starts from the same
-    # seed either way, so a batch's chains and noise do not depend on it (its floats may, in the last bits, on the
-    # thread count).
+    # chains per second of one 2-thread process (docs/design.md §12). Each chain draws its policy noise from a
+    # generator of its own, so a chain's result depends on neither `batch` nor `workers` at equal thread counts (the
+    # floats differ in the last bits between thread counts, and the closed loop amplifies them: docs/design.md §12).
     workers: int = 1
     # Frame sizes of the env cameras (the tiny policy's VAE resizes to its own input size).
     image_size: int = 64
@@ -92,7 +92,7 @@ class Tabletop:
             elif policy == "random":
                 ctrl = RandomController(len(part), seed=seed)
             else:
-                ctrl = policy(len(part), partial(eval_instruction, paraphrases=settings.paraphrases))
+                ctrl = policy(len(part), partial(eval_instruction, paraphrases=settings.paraphrases), first=start)
             env = TabletopVecEnv.for_sequences(part, settings.image_size, settings.gripper_size)
             videos = min(len(part), max(0, record - start))  # the first `record` chains, whichever batch holds them
             return run_chains(ctrl, part, env, settings.max_steps, record=videos, progress=progress,
