@@ -41,7 +41,7 @@ def test_predict_actions_through_the_controller(rng_device_guard):
             return np.zeros((len(texts), self.dim), np.float32)
 
     ctl = PolicyController(policy, 2, Zeros(), policy.cfg.cameras, lambda task: f"do {task}", seed=0)
-    assert ctl.generator.device == policy_device(policy)
+    assert len(ctl.generators) == 2 and all(g.device == policy_device(policy) for g in ctl.generators)
     mask = np.ones(2, bool)
     ctl.begin({}, ["open_drawer", "push_button"], mask)
     obs = {cam: np.zeros((2, 64, 64, 3), np.uint8) for cam in policy.cfg.cameras}
