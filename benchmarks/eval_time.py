@@ -6,7 +6,7 @@ call — the VAE encode of both cameras, the VPM's first step, the Video Former,
 env's physics and rendering. Prints one JSON line: wall seconds in all and per part, policy calls, env steps.
 
     python benchmarks/eval_time.py --chains 100 --batch 100 [--policy DIR] [--feature-dtype bf16] [--clips-per-call 0]
-        [--quick]
+        [--no-hold] [--quick]
 """
 
 from __future__ import annotations
@@ -47,6 +47,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--clips-per-call", type=int, default=None,
                     help="VideoActionPolicy.cpu_clips_per_call (0: one UNet call per batch)")  # fmt: skip
+    ap.add_argument("--no-hold", action="store_true",
+                    help="env.hold=false: each chain re-plans at the step its chunk runs out (calls for a few envs)")
     ap.add_argument("--quick", action="store_true", help="4 one-subtask chains of 40 steps (well under a minute)")
     args = ap.parse_args()
     if args.quick:
@@ -76,18 +78,22 @@ def main() -> None:
 
     factory = policy_factory(policy, SentenceEncoder(), args.seed, feature_dtype=args.feature_dtype)
     settings = TabletopEval(suite="fixtures", scenes=["A", "B", "C", "D"], num_chains=args.chains, batch=args.batch,
-                            chain_len=args.chain_len, max_steps=args.max_steps)  # fmt: skip
+                            chain_len=args.chain_len, max_steps=args.max_steps, hold=not args.no_hold)  # fmt: skip
     t0 = time.perf_counter()
     outcome = ENV.evaluate(settings, factory, seed=args.seed, record=0, progress=False)
     wall = time.perf_counter() - t0
     parts = {k: round(v, 2) for k, v in sorted(totals.items())}
+    chain_steps = sum(sum(c["steps"]) for c in outcome.units)
     accounted = totals["policy_call"] + totals["physics"] + totals["render"]
     print(json.dumps({
         "policy": args.policy, "chains": args.chains, "batch": args.batch, "feature_dtype": args.feature_dtype,
-        "threads": args.threads, "clips_per_call": policy.cpu_clips_per_call, "wall_s": round(wall, 2),
-        "parts_s": parts,
+        "threads": args.threads, "clips_per_call": policy.cpu_clips_per_call, "hold": settings.hold,
+        "wall_s": round(wall, 2), "parts_s": parts,
         "rest_s": round(wall - accounted, 2), "policy_calls": counts["policy_call"], "env_steps": counts["physics"],
         "avg_len": outcome.summary["avg_len"],
+        # the chains' own steps (env_steps counts the batch's steps, held and ended envs included): per chain step,
+        # the cost of runs whose chains differ is comparable
+        "chain_steps": chain_steps, "ms_per_chain_step": round(wall / chain_steps * 1000, 2),
     }))  # fmt: skip
 
 

@@ -6,7 +6,8 @@ On the same windows of a training and a held-out latent cache (future frames 1..
 - `mean_xT`: one denoiser call on pure noise, D(x_T; σ_max, c) ≈ E[x0 | c], the model's best L2 guess from the
   condition alone (no sampler involved);
 - `posterior_sigma_data`: D(x0 + σ_data·ε; σ_data, c), what the model makes of a noisy view of the truth;
-- `ode{n}@{σ_max}`: Euler ODE samples of n Karras steps from σ_max to the VPM's σ_min (same x_T for all);
+- `ode{n}@{σ_max}`: Euler ODE samples of n Karras steps from σ_max to the VPM's σ_min (same ε for all; a residual
+  VPM starts from its first frame plus σ_max·ε, so a small σ_max is SDEdit from "nothing moves");
 - `trajectory` (with `--trajectory`): along the ODE of the largest `--steps` count from the first σ_max, the L1
   of each step's denoised D on the values that stay put (|x_t − x_0| ≤ 0.02, future frames) and on those that
   move; it shows at which σ the sample gains the error its final L1 carries;
@@ -82,12 +83,18 @@ def main() -> None:
             sd = vpm.pre.sigma_data
             preds["posterior_sigma_data"] = vpm(x0 + sd * torch.randn(x0.shape, generator=g), sd, cond)
             trajectory: list[dict[str, float]] = []  # one row per ODE step, then the sample (σ = 0)
+            # A residual VPM denoises x − z_0, so a start below its own σ_max is z_0 + σ_max·ε (SDEdit from "nothing
+            # moves"): around 0 it would be far off the clip. At its own σ_max the start is its sampler's, σ_max·ε
+            # (there z_0 is lost in the noise).
+            z0 = cond["first_latent"][:, None].float() if c.residual else torch.zeros(())
             for smax in sigma_maxes:
                 for k in steps:
                     traced = args.trajectory and smax == sigma_maxes[0] and k == max(steps)
                     seen: list = []  # StepInfo of each step of the traced ODE
                     sigmas = karras_sigmas(k, c.sigma_min, smax)
-                    sample = euler_sample(vpm, smax * x_T, sigmas, cond, callback=seen.append if traced else None)
+                    hook = seen.append if traced else None
+                    start = z0 if smax < c.sigma_max else 0.0
+                    sample = euler_sample(vpm, start + smax * x_T, sigmas, cond, callback=hook)
                     preds[f"ode{k}@{smax:g}"] = sample
                     for info in seen:
                         trajectory.append({"sigma": round(float(info.sigma), 4), **static_moving_l1(info.denoised, x0)})

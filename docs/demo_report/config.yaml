@@ -165,6 +165,7 @@ base_agm:
     max_steps: 360
     batch: 100
     workers: 1
+    hold: true
     image_size: 64
     gripper_size: 32
     paraphrases: eval
@@ -333,6 +334,7 @@ train_agm:
     max_steps: 360
     batch: 100
     workers: 1
+    hold: true
     image_size: 64
     gripper_size: 32
     paraphrases: eval
@@ -354,6 +356,7 @@ evaluate:
     max_steps: 360
     batch: 100
     workers: 0
+    hold: true
     image_size: 64
     gripper_size: 32
     paraphrases: eval
@@ -381,6 +384,7 @@ er:
     max_steps: 360
     batch: 100
     workers: 1
+    hold: true
     image_size: 64
     gripper_size: 32
     paraphrases: eval

@@ -178,6 +178,21 @@ def test_run_chains_counts_the_oracles_successes_and_carries_start_info():
         run_chains(SliderController(3), seqs[:1] * 3, env, progress=False)
 
 
+def test_held_envs_are_not_stepped_and_the_chains_stay_the_same():
+    """hold: an env whose chunk ran out is not stepped while the others finish theirs; the chains are unchanged."""
+    seqs = [_seq(["move_slider_left", "move_slider_right", "move_slider_left"]), _seq(["move_slider_right"] * 3)]
+    runs = {}
+    for hold in (False, True):
+        env = _env(2)
+        res = run_chains(SliderController(2, idle=[1]), seqs, env, max_steps=10, progress=False, hold=hold)
+        runs[hold] = ([(c.completed, c.steps) for c in res.chains], [len(e.actions) for e in env.envs])
+    assert runs[True][0] == runs[False][0] == [(3, [3, 3, 3]), (0, [10])]
+    # held, env 0 steps only its own 9 steps (without holding it steps on, unjudged, until env 1's chain ends)
+    assert runs[True][1] == [9, 10] and runs[False][1] == [10, 10]
+    with pytest.raises(ValueError, match="moving"):
+        _env(2).step(np.zeros((2, 7)), np.array([True]))
+
+
 def test_evaluate_calvin_writes_the_run_folder(tmp_path):
     seqs = [_seq(["move_slider_left", "move_slider_right"])] * 3
     cfg = EvaluateConfig(policy="random", record=1, env=CalvinEval(dataset_path="unused", num_chains=3, chain_len=2,

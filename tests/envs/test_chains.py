@@ -67,3 +67,70 @@ def test_observer_sees_every_executed_action_then_the_final_frame(seqs):
     assert np.allclose(calls[0][0], calls[0][1], atol=1e-6)  # the state the controller saw is the observed one
     # the step after an action starts from a state the action moved
     assert not np.allclose(calls[1][1], calls[0][1])
+
+
+class CountingChunkedExpert:
+    """K = 3 chunks: the expert's action, then two steps that only hold the gripper (the expert, a third as fast).
+    One expert per env, at a fixed speed, so an env's actions depend on its own history alone (as a learned
+    policy's do with per-chain noise); logs how many envs each call serves."""
+
+    def __init__(self, scenes):
+        self.experts = [ExpertController([s], speed=(1.0, 1.0)) for s in scenes]
+        self.calls = []
+
+    @staticmethod
+    def _row(state, i):
+        return {k: v[i : i + 1] for k, v in state.items()}
+
+    def begin(self, state, tasks, mask):
+        for i in np.flatnonzero(mask):
+            self.experts[i].begin(self._row(state, i), [tasks[i]], np.ones(1, bool))
+
+    def act(self, obs, state, mask):
+        self.calls.append(int(mask.sum()))
+        out = np.zeros((len(self.experts), 3, 7), np.float32)
+        for i in np.flatnonzero(mask):
+            a = self.experts[i].act(None, self._row(state, i), np.ones(1, bool))[0, 0]
+            out[i, 0], out[i, 1:, 6] = a, a[6]
+        return out
+
+
+def test_holding_spent_chunks_keeps_every_chain_and_fills_the_calls(seqs):
+    """hold: envs whose chunk ran out wait unstepped for the others, so the chains are the same, the calls fewer."""
+    part = seqs[:8]
+    runs = {}
+    for hold in (False, True):
+        ctrl = CountingChunkedExpert([s for s, _, _ in part])
+        res = run_chains(ctrl, part, TabletopVecEnv.for_sequences(part), max_steps=360, record=3, progress=False,
+                         hold=hold)  # fmt: skip
+        runs[hold] = (res, ctrl.calls)
+    (plain, plain_calls), (held, held_calls) = runs[False], runs[True]
+    assert [(c.completed, c.steps) for c in held.chains] == [(c.completed, c.steps) for c in plain.chains]
+    assert sum(c.completed for c in held.chains) > 0  # a subtask ended mid-chunk somewhere: holding did something
+    assert len(held_calls) < len(plain_calls) and np.mean(held_calls) > np.mean(plain_calls)
+    # a held video shows its own chain's steps only: its first frame, then one per step it took
+    for v, c in zip(held.videos, held.chains, strict=False):
+        assert len(v) == sum(c.steps) + 1
+    for vh, vp, c in zip(held.videos, plain.videos, held.chains, strict=False):
+        assert np.array_equal(vh, vp[: sum(c.steps) + 1])  # the same frames as without holding, to the chain's end
+
+
+def test_hold_refuses_an_observer(seqs):
+    with pytest.raises(ValueError, match="observer"):
+        run_chains(RandomController(2), seqs[:2], TabletopVecEnv.for_sequences(seqs[:2]), progress=False, hold=True,
+                   observer=lambda *a: None)  # fmt: skip
+
+
+def test_a_held_env_keeps_its_state_and_the_others_step_as_in_a_full_step(seqs):
+    full, part = TabletopVecEnv.for_sequences(seqs[:3]), TabletopVecEnv.for_sequences(seqs[:3])
+    states = {k: np.stack([np.asarray(st[k]) for _, st, _ in seqs[:3]]) for k in ("robot_obs", "scene_obs")}
+    full.reset(states=states)
+    part.reset(states=states)
+    a = np.tile(np.array([0.5, -0.3, 0.2, 0, 0, 0.4, -1.0], np.float32), (3, 1))
+    moved = full.step(a)
+    held = part.step(a, np.array([True, False, True]))
+    assert np.array_equal(held["robot_obs"][[0, 2]], moved["robot_obs"][[0, 2]])
+    assert np.array_equal(held["rgb_static"][[0, 2]], moved["rgb_static"][[0, 2]])
+    assert np.array_equal(part.get_state()["robot_obs"][1], states["robot_obs"][1])
+    with pytest.raises(ValueError, match="moving"):
+        part.step(a, np.array([1, 0, 1]))

@@ -82,3 +82,17 @@ def test_a_chains_result_does_not_depend_on_its_batch(tmp_path):
     for i in range(4):
         name = f"chain_{i:02d}.gif"
         assert (tmp_path / "2" / "videos" / name).read_bytes() == (tmp_path / "4" / "videos" / name).read_bytes()
+
+
+def test_holding_spent_chunks_leaves_the_policys_chains_unchanged(tmp_path):
+    """env.hold (the chains whose chunk ran out wait for the batch's others): the same chains as re-planning at once."""
+    from vampo.train import torch_threads
+
+    args = ["policy=shipped:suite", "env.suite=fixtures", "env.scenes=[A,B,C,D]", "env.num_chains=4",
+            "env.max_steps=40", "env.batch=4", "record=0"]  # fmt: skip
+    with torch_threads(1):
+        runs = {h: evaluate(load_config(EvaluateConfig, "smoke", [*args, f"env.hold={h}"], stage="evaluate"),
+                            tmp_path / str(h), progress=False) for h in ("false", "true")}  # fmt: skip
+    assert runs["true"]["chains"] == runs["false"]["chains"]
+    # a subtask ended before its chain's chunk did, so that chain waited for the others: holding was exercised
+    assert any(0 < sum(c["steps"][: c["completed"]]) % 10 for c in runs["true"]["chains"])

@@ -5,7 +5,9 @@ chunk from ONE batched controller call (all K actions of a chunk are executed, a
 step the oracle judges the current subtask from the state at its start and now. A subtask that succeeds
 starts the next one (the controller is told, and re-plans at once); one that runs out of its step budget
 ends the chain. The controller is anything with `begin` and `act` (a learned policy, the scripted
-experts, random actions), so every baseline goes through the same loop.
+experts, random actions), so every baseline goes through the same loop. With `hold`, an env whose chunk
+ran out waits unstepped until every active env's has, so a learned policy is called for all of them at once
+(docs/design.md §12): the chains are the same, the calls fuller.
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ def run_chains(
     progress: bool = True,
     observer: Observer | None = None,
     position: int = 0,
+    hold: bool = False,
 ) -> EvalResult:
     """Run every (scene, start state, chain) with `controller` in `env`; returns chain results and the summary.
 
@@ -67,9 +70,16 @@ def run_chains(
     `observer(obs, state, action)` sees every step before it is executed (action (N, 7)) and, after the last
     one, the final observation with action None — how expert rollouts are recorded into a dataset. `position`:
     the progress bar's line (batches evaluated side by side in worker processes each keep their own).
+    `hold`: an env whose chunk has run out (or was dropped at a subtask's end) is not stepped until every active
+    env's has, then all get theirs from one call. A waiting env spends no step of its budget and its observation
+    does not change, so each chain's steps and inputs are those it has without holding (and, with per-chain
+    noise, its policy draws): only the calls change, one per chunk instead of one per step for whichever envs ran
+    out. Needs `env.step(actions, moving)`; videos then show each chain's own steps only, to its end.
     """
     if not sequences:
         raise ValueError("no evaluation sequences given")
+    if hold and observer is not None:
+        raise ValueError("run_chains: hold=True cannot record with an observer (it sees every env at every step)")
     n = len(sequences)
     scenes = [s for s, _, _ in sequences]
     chains = [tuple(c) for _, _, c in sequences]
@@ -87,22 +97,28 @@ def run_chains(
     sub_steps = np.zeros(n, int)
     controller.begin(sub_start, [c[0] for c in chains], active.copy())
     queue = ChunkQueue(n)
-    frames: list[np.ndarray] = []
+    frames = [[obs["rgb_static"][i].copy()] for i in range(min(record, n))]  # each recorded chain's frames
     bar = tqdm(total=int(lengths.sum()), desc="subtasks", disable=not progress, leave=False, position=position)
     while active.any():
         state = env.get_state()
-        queue.refill(controller, obs, state, active)
+        spent = queue.spent() & active
+        if hold and spent.any() and not spent[active].all():
+            moving = active & ~spent  # the spent wait (unstepped) for the others' chunks to run out
+        else:
+            queue.refill(controller, obs, state, active)
+            moving = active.copy()
         a = queue.pop()  # (N, 7)
         if observer is not None:
             observer(obs, state, a)
-        if record:
-            frames.append(obs["rgb_static"][:record].copy())
-        obs = env.step(a)
-        sub_steps += active
+        obs = env.step(a, moving) if hold else env.step(a)  # without hold, ended chains step on, unjudged
+        for i, f in enumerate(frames):
+            if moving[i] or not hold:
+                f.append(obs["rgb_static"][i].copy())
+        sub_steps += moving
         cur = [chains[i][min(k[i], lengths[i] - 1)] for i in range(n)]
         now = env.get_state()
-        ok = env.oracle.success(sub_start, now, cur) & active
-        timeout = active & ~ok & (sub_steps >= max_steps)
+        ok = env.oracle.success(sub_start, now, cur) & moving
+        timeout = moving & ~ok & (sub_steps >= max_steps)
         for i in np.flatnonzero(ok | timeout):
             results[i].steps.append(int(sub_steps[i]))
         for i in np.flatnonzero(ok):
@@ -121,8 +137,6 @@ def run_chains(
     bar.close()
     if observer is not None:
         observer(obs, env.get_state(), None)
-    if record:
-        frames.append(obs["rgb_static"][:record].copy())
     chain_len = int(lengths.max())
     summary = summarize_chains([r.completed for r in results], chain_len)
     per_task: dict[str, dict[str, float]] = {}
@@ -133,7 +147,7 @@ def run_chains(
             t["successes"] += int(j < r.completed)
     for t in per_task.values():
         t["success_rate"] = t["successes"] / t["attempts"]
-    videos = [np.stack([f[i] for f in frames]) for i in range(min(record, n))] if record else []
+    videos = [np.stack(f) for f in frames]
     return EvalResult(results, summary, dict(sorted(per_task.items())), videos)
 
 

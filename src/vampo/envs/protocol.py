@@ -38,6 +38,14 @@ def clip_action(action: np.ndarray) -> np.ndarray:
     return a
 
 
+def moving_mask(moving: np.ndarray, n: int) -> np.ndarray:
+    """A vec env's `step(actions, moving)` mask as (n,) bool: the envs that step (the others keep their state)."""
+    m = np.asarray(moving)
+    if m.shape != (n,) or m.dtype != bool:
+        raise ValueError(f"moving must be a bool mask of shape ({n},), got {m.dtype} {m.shape}")
+    return m
+
+
 def rel_action(delta_pos: np.ndarray, delta_euler: np.ndarray, gripper: np.ndarray) -> np.ndarray:
     """The relative action for a desired Δpos (m), Δeuler (rad) and gripper command (…, 7)."""
     a = np.concatenate(
@@ -103,9 +111,13 @@ class ChunkQueue:
         self.chunks: np.ndarray | None = None  # (N, K, 7)
         self.ptr = np.zeros(n, int)  # next action of each env's chunk
 
+    def spent(self) -> np.ndarray:
+        """(N,) bool: the envs whose chunk has run out (or was dropped); all of them before the first refill."""
+        return self.ptr >= (self.chunks.shape[1] if self.chunks is not None else 0)
+
     def refill(self, controller: Controller, obs: Any, state: Any, active: np.ndarray) -> None:
         """One batched `controller.act` for the active envs whose chunk is spent (or dropped)."""
-        need = active & (self.ptr >= (self.chunks.shape[1] if self.chunks is not None else 0))
+        need = active & self.spent()
         if not need.any():
             return
         chunk = np.asarray(controller.act(obs, state, need), dtype=np.float32)

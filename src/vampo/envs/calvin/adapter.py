@@ -216,20 +216,23 @@ class CalvinVecEnv:
             self._record(i, env.reset(robot_obs=robot[row].copy(), scene_obs=scene[row].copy()), env.get_info())
         return self._batch()
 
-    def step(self, actions: np.ndarray) -> dict[str, np.ndarray]:
-        """Apply (N, 7) CALVIN `rel_actions` (clipped; gripper snapped to ±1) to each env; the new observations."""
+    def step(self, actions: np.ndarray, moving: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Apply (N, 7) CALVIN `rel_actions` (clipped; gripper snapped to ±1) to each env — only to those in
+        `moving` (N,) bool if given, the others keep their state; the new observations."""
         actions = np.asarray(actions)
         if actions.shape != (self.num_envs, protocol.ACTION_DIM):
             raise ValueError(f"actions must have shape ({self.num_envs}, 7), got {actions.shape}")
         a = protocol.clip_action(actions).astype(np.float64)  # (N, 7); calvin's robot scales its row in place
-        if all(hasattr(env, "step_async") for env in self.envs):
-            for i, env in enumerate(self.envs):
+        idx = range(self.num_envs) if moving is None else np.flatnonzero(protocol.moving_mask(moving, self.num_envs))
+        envs = [(int(i), self.envs[i]) for i in idx]
+        if all(hasattr(env, "step_async") for _, env in envs):
+            for i, env in envs:
                 env.step_async(a[i].copy())
-            for i, env in enumerate(self.envs):
+            for i, env in envs:
                 obs, _, _, info = env.step_wait()
                 self._record(i, obs, info)
             return self._batch()
-        for i, env in enumerate(self.envs):
+        for i, env in envs:
             obs, _, _, info = env.step(a[i].copy())
             self._record(i, obs, info)
         return self._batch()

@@ -55,13 +55,16 @@ class CalvinEval(EvalSettings):
     tasks: list[str] = field(default_factory=list)
     # Episodes per task in the one-task protocol.
     episodes_per_task: int = 20
-    # PyBullet envs stepped together (one batched policy call per control step); 1 is CALVIN's own setting.
+    # PyBullet envs stepped together (with `hold`, one batched policy call per chunk); 1 is CALVIN's own setting.
     batch: int = 1
     # batch > 1: each env in its own worker process (parallel, one PyBullet client per process); false: clients
     # of this process.
     processes: bool = True
     # CALVIN's per-subtask step budget (EP_LEN).
     max_steps: int = 360
+    # batch > 1: a learned policy's env whose chunk ran out waits, unstepped, until the batch's others' have, for
+    # one full policy call per chunk (the chains are the same: docs/design.md §12); false: it re-plans at once.
+    hold: bool = True
     # 0: CALVIN's fixed list; another seed draws num_chains of its 1000 sequences at random (and seeds L-CALVIN's
     # and the one-task start states).
     seed: int = 0
@@ -218,7 +221,7 @@ class Calvin:
                 else:
                     ctrl = policy(len(part), instruction, first=start)
                 tally.add(run_chains(ctrl, part, part_env, settings.max_steps, record=tally.videos_wanted,
-                                     progress=progress))  # fmt: skip
+                                     progress=progress, hold=settings.hold and callable(policy)))  # fmt: skip
                 done = tally.completed
                 log.info("CALVIN %d/%d, avg_len so far %.3f", len(done), len(sequences), np.mean(done))
         finally:

@@ -100,13 +100,33 @@ class TabletopVecEnv:
         """Copies of the batched state (float64): what the oracle and the experts read."""
         return {"robot_obs": self.robot.copy(), "scene_obs": self.scene.copy()}
 
-    def step(self, actions: np.ndarray) -> dict[str, np.ndarray]:
-        """Apply (N, 7) relative actions and return the new observation batch."""
+    def step(self, actions: np.ndarray, moving: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Apply (N, 7) relative actions and return the new observation batch. With `moving` (N,) bool only those
+        envs are stepped and rendered, the others keep their state and images (each env's physics and image are
+        rows of their own, so the moving ones come out as in a full step)."""
         actions = np.asarray(actions)
         if actions.shape != (self.num_envs, protocol.ACTION_DIM):
             raise ValueError(f"actions must have shape ({self.num_envs}, 7), got {actions.shape}")
-        self.robot, self.scene = physics.step(self.robot, self.scene, actions, self.layout)
-        return self._observe()
+        if moving is None:
+            self.robot, self.scene = physics.step(self.robot, self.scene, actions, self.layout)
+            return self._observe()
+        # only the moving envs are stepped and rendered (held and ended chains are most of a batch's tail)
+        m = protocol.moving_mask(moving, self.num_envs)
+        robot, scene = self.robot.copy(), self.scene.copy()
+        layout = self.layout.subset(np.flatnonzero(m))
+        if m.any():
+            robot[m], scene[m] = physics.step(self.robot[m], self.scene[m], actions[m], layout)
+        self.robot, self.scene = robot, scene
+        if self._last is None or not self.render_images:
+            return self._observe()
+        obs = {k: v.copy() for k, v in self._last.items()}
+        if m.any():
+            for k, v in self.renderer.render(robot[m], scene[m], layout).items():
+                obs[k][m] = v
+        obs["robot_obs"] = robot.astype(np.float32)
+        obs["scene_obs"] = scene.astype(np.float32)
+        self._last = obs
+        return obs
 
     def render(self) -> np.ndarray:
         """Static camera images of the current state, (N, H, W, 3) uint8."""

@@ -36,7 +36,7 @@ class TabletopEval(EvalSettings):
     seed: int = 0
     # CALVIN's per-subtask step budget.
     max_steps: int = 360
-    # Chains stepped together in one vectorised env (one batched policy call per control step).
+    # Chains stepped together in one vectorised env (with `hold`, one batched policy call per chunk).
     batch: int = 100
     # Batches evaluated at once, each in a forked worker process with torch threads // workers threads (CPU
     # policies only); 0: one per torch thread on CPU, 1 on a GPU. On 2 cores two 1-thread workers ran 1.5× the
@@ -44,6 +44,11 @@ class TabletopEval(EvalSettings):
     # generator of its own, so a chain's result depends on neither `batch` nor `workers` at equal thread counts (the
     # floats differ in the last bits between thread counts, and the closed loop amplifies them: docs/design.md §12).
     workers: int = 1
+    # A learned policy's chain whose chunk ran out waits, unstepped, until every chain of its batch has, so the
+    # policy is asked for all of their chunks at once (one full call per chunk instead of a small one every step).
+    # A waiting chain spends no step of its budget and sees nothing change, so the chains are the same
+    # (docs/design.md §12); false: each re-plans at the step its chunk runs out (before 2026-12-24).
+    hold: bool = True
     # Frame sizes of the env cameras (the tiny policy's VAE resizes to its own input size).
     image_size: int = 64
     gripper_size: int = 32
@@ -96,7 +101,7 @@ class Tabletop:
             env = TabletopVecEnv.for_sequences(part, settings.image_size, settings.gripper_size)
             videos = min(len(part), max(0, record - start))  # the first `record` chains, whichever batch holds them
             return run_chains(ctrl, part, env, settings.max_steps, record=videos, progress=progress,
-                              position=worker_slot())  # fmt: skip
+                              position=worker_slot(), hold=settings.hold and callable(policy))  # fmt: skip
 
         for res in map_batches(run_batch, len(starts), settings.workers):
             tally.add(res)
