@@ -106,7 +106,7 @@ def test_holding_spent_chunks_keeps_every_chain_and_fills_the_calls(seqs):
         runs[hold] = (res, ctrl.calls)
     (plain, plain_calls), (held, held_calls) = runs[False], runs[True]
     assert [(c.completed, c.steps) for c in held.chains] == [(c.completed, c.steps) for c in plain.chains]
-    assert sum(c.completed for c in held.chains) > 0  # a subtask ended mid-chunk somewhere: holding did something
+    assert sum(c.completed for c in held.chains) > 0  # subtasks end, so chunks are dropped and envs fall out of phase
     assert len(held_calls) < len(plain_calls) and np.mean(held_calls) > np.mean(plain_calls)
     # a held video shows its own chain's steps only: its first frame, then one per step it took
     for v, c in zip(held.videos, held.chains, strict=False):
